@@ -1,0 +1,141 @@
+"""The ``bevkit`` command: argument parsing only; the work happens in the library.
+
+    bevkit train transform=splat2bev [KEY=VALUE ...]
+    bevkit data synth --out DIR --scenes N --samples M --seed S
+    bevkit data show --out FILE.png [data.root=DIR ...]
+    bevkit transforms list [--check]
+
+Errors that bevkit raises on bad input are printed as one line (``bevkit: error: ...``);
+set ``BEVKIT_DEBUG=1`` to see the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+__all__ = ["main"]
+
+
+def _user_error(exc: BaseException) -> bool:
+    # bevkit's own exception classes carry messages written for the user.
+    return type(exc).__module__.startswith("bevkit") or isinstance(exc, FileNotFoundError)
+
+
+def _cmd_train(args) -> int:
+    from bevkit.config import build_config
+    from bevkit.train.trainer import train
+
+    cfg = build_config(args.overrides)
+    result = train(cfg)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"bevkit train: {cfg.transform_name} on {cfg.task}: {result.steps} steps in "
+              f"{result.seconds / 60:.1f} min; run dir {result.run_dir}")
+        for stage, metrics in result.metrics.items():
+            if metrics:
+                ious = ", ".join(f"{task} IoU@0.5 {100 * m['iou@0.5']:.1f}" for task, m in metrics.items())
+                print(f"  after stage {stage}: {ious}")
+        for stage, path in result.checkpoints.items():
+            print(f"  checkpoint {stage}: {path}")
+    return 0
+
+
+def _cmd_data_synth(args) -> int:
+    from bevkit.data.synthetic import generate_world
+
+    out = generate_world(args.out, num_scenes=args.scenes, samples_per_scene=args.samples, seed=args.seed,
+                         image_width=args.width, image_height=args.height, overwrite=args.overwrite,
+                         progress=not args.quiet)
+    print(f"bevkit data synth: wrote {args.scenes} scenes x {args.samples} samples to {out}")
+    return 0
+
+
+def _cmd_data_show(args) -> int:
+    from bevkit.config import build_config
+    from bevkit.data.visualize import draw_sample
+    from bevkit.train.trainer import build_dataset, resolve_data_root
+
+    cfg = build_config(args.overrides)
+    root, version = resolve_data_root(cfg)
+    split = args.split or cfg.data.val_split
+    dataset = build_dataset(cfg, split, train=False, root=root, version=version)
+    if not 0 <= args.index < len(dataset):
+        raise IndexError(f"--index {args.index} is outside the {len(dataset)} samples of split {split!r}")
+    out = draw_sample(dataset[args.index], dataset.protocol, args.out)
+    print(f"bevkit data show: wrote {out}")
+    return 0
+
+
+def _cmd_transforms_list(args) -> int:
+    from bevkit.transforms.registry import available_transforms, check_transforms
+
+    infos = available_transforms()
+    status = {}
+    if args.check:
+        status = {name: (ok, err) for name, ok, err in check_transforms()}
+    width = max([len(i.name) for i in infos] + [4])
+    owidth = max([len(i.origin) for i in infos] + [6])
+    print(f"{'name':<{width}}  {'origin':<{owidth}}  description")
+    for info in infos:
+        line = f"{info.name:<{width}}  {info.origin:<{owidth}}  {info.description}"
+        if args.check:
+            ok, err = status[info.name]
+            line += "  [ok]" if ok else f"  [FAILED: {err}]"
+        print(line)
+    if args.check and not all(ok for ok, _ in status.values()):
+        return 1
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bevkit", description="Benchmark BEV view transforms on nuScenes.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train a transform: bevkit train transform=NAME [KEY=VALUE ...]")
+    p.add_argument("overrides", nargs="*", help="config overrides, e.g. transform=lss task=vehicle train.epochs=2")
+    p.set_defaults(func=_cmd_train)
+
+    data = sub.add_parser("data", help="the synthetic world and data pictures").add_subparsers(
+        dest="data_command", required=True)
+    p = data.add_parser("synth", help="write a synthetic world in the nuScenes format")
+    p.add_argument("--out", required=True, help="the data root to create")
+    p.add_argument("--scenes", type=int, default=24)
+    p.add_argument("--samples", type=int, default=10, help="keyframes per scene")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=800, help="camera image width in pixels")
+    p.add_argument("--height", type=int, default=450, help="camera image height in pixels")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing world at --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_data_synth)
+    p = data.add_parser("show", help="draw one sample: the 6 cameras and the BEV targets")
+    p.add_argument("--out", required=True, help="the PNG file to write")
+    p.add_argument("--split", default=None, help="split to draw from (default: data.val_split)")
+    p.add_argument("--index", type=int, default=0, help="sample index within the split")
+    p.add_argument("overrides", nargs="*", help="data overrides, e.g. data.root=DIR task=vehicle,lane")
+    p.set_defaults(func=_cmd_data_show)
+
+    tr = sub.add_parser("transforms", help="registered view transforms").add_subparsers(
+        dest="transforms_command", required=True)
+    p = tr.add_parser("list", help="list transforms without importing them")
+    p.add_argument("--check", action="store_true", help="import each transform and report failures")
+    p.set_defaults(func=_cmd_transforms_list)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("bevkit: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - turn bevkit's input errors into one line
+        if os.environ.get("BEVKIT_DEBUG") or not _user_error(exc):
+            raise
+        print(f"bevkit: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""Typed run configuration: dataclasses merged with OmegaConf dotlist overrides.
+
+``bevkit train transform=lss data.root=/data/nuscenes task=vehicle train.epochs=2`` becomes a
+:class:`RunConfig`. ``transform=NAME`` selects a registered transform; ``transform.KEY=VALUE``
+sets a field of that transform's own config dataclass. A key that does not exist is an
+error naming the valid keys, never a silent default.
+
+Presets (``preset=cpu`` by default, or ``preset=paper``) are plain override lists applied
+before the user's overrides, so every value a run used is visible in its saved config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
+
+from bevkit.data.protocol import Protocol
+
+__all__ = [
+    "ConfigError",
+    "DataConfig",
+    "ModelConfig",
+    "TrainConfig",
+    "RunConfig",
+    "PRESETS",
+    "TASK_ALIASES",
+    "parse_tasks",
+    "build_config",
+    "config_to_dict",
+    "config_fingerprint",
+]
+
+TASK_ALIASES = {"ped": "pedestrian", "veh": "vehicle", "car": "vehicle"}
+
+
+class ConfigError(ValueError):
+    """A bad override: unknown key, wrong type or bad value. The message says what to do."""
+
+
+@dataclass
+class DataConfig:
+    root: str | None = None  # None: the synthetic demo world, generated on first use
+    version: str | None = None  # None: v1.0-trainval, or the synthetic version for the demo world
+    train_split: str = "train"
+    val_split: str = "val"
+    augment: bool = True  # training split only; evaluation never augments
+    depth_source: str | None = None  # None, "exact", "lidar" or "dir:<path>"
+    cache_dir: str | None = None
+    num_workers: int = 2
+    batch_size: int = 2
+    max_train_samples: int | None = None
+    max_val_samples: int | None = None
+    protocol: Protocol = field(default_factory=Protocol)
+
+
+@dataclass
+class ModelConfig:
+    backbone: str = "tiny"
+    backbone_weights: str | None = None  # a local timm-format checkpoint; nothing is downloaded
+    feature_channels: int = 64
+    feature_stride: int = 8
+    bev_width: int = 64
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 6
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    schedule: str = "onecycle"  # "onecycle", "cosine" or "constant"
+    warmup_pct: float = 0.1
+    grad_clip: float = 5.0
+    accumulate: int = 1  # micro-batches per optimiser step
+    amp: str = "auto"  # "auto" (bf16/fp16 on CUDA only), "off"
+    seed: int = 0
+    deterministic: bool = False
+    device: str = "auto"  # "auto", "cpu", "cuda", "cuda:1", ...
+    out_dir: str | None = None  # None: runs/<transform>-<task>
+    resume: str = "auto"  # "auto" (latest checkpoint in out_dir), "never", or a checkpoint path
+    stages: list[str] | None = None  # a subset of the transform's stages, e.g. [head,joint]
+    val_every: int = 1  # epochs
+    log_every: int = 10  # steps
+    max_steps_per_epoch: int | None = None
+    tensorboard: bool = True
+    progress: bool = True
+
+
+@dataclass
+class RunConfig:
+    transform_name: str = "lss"
+    preset: str = "cpu"
+    task: str = "vehicle"  # comma-separated; aliases: ped -> pedestrian
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    transform: Any = MISSING  # the selected transform's own config dataclass
+
+    @property
+    def tasks(self) -> list[str]:
+        return parse_tasks(self.task)
+
+
+# Presets are data: override lists applied under the user's overrides.
+PRESETS: dict[str, list[str]] = {
+    # Sized for a 2-core laptop or CI: a baseline learns a clearly non-zero vehicle IoU in minutes.
+    "cpu": [],
+    # The paper's setting: 224x480, EfficientNet-b4 class backbone, 128-wide BEV features.
+    "paper": [
+        "model.backbone=efficientnet_b4",
+        "model.feature_channels=128",
+        "model.bev_width=128",
+        "train.lr=3e-4",
+        "train.epochs=20",
+        "data.batch_size=4",
+        "data.num_workers=8",
+    ],
+}
+
+
+def parse_tasks(spec: str | list[str]) -> list[str]:
+    """``"vehicle,ped"`` -> ``["vehicle", "pedestrian"]``; order kept, duplicates dropped."""
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    out: list[str] = []
+    for item in items:
+        name = TASK_ALIASES.get(item.strip(), item.strip())
+        if name and name not in out:
+            out.append(name)
+    if not out:
+        raise ConfigError("task is empty: give e.g. task=vehicle or task=vehicle,pedestrian,lane")
+    return out
+
+
+def _split_overrides(overrides: list[str]) -> tuple[str | None, str | None, list[str]]:
+    transform = preset = None
+    rest = []
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not KEY=VALUE (e.g. train.epochs=2)")
+        key, value = item.split("=", 1)
+        key = key.strip().lstrip("+")
+        if key in ("transform", "transform_name"):
+            transform = value.strip()
+        elif key == "preset":
+            preset = value.strip()
+        else:
+            rest.append(f"{key}={value}")
+    return transform, preset, rest
+
+
+def _valid_keys(node, prefix: str = "") -> list[str]:
+    keys = []
+    for k in node.keys() if hasattr(node, "keys") else []:
+        v = node._get_node(k)
+        full = f"{prefix}{k}"
+        if OmegaConf.is_dict(v):
+            keys.extend(_valid_keys(v, full + "."))
+        else:
+            keys.append(full)
+    return keys
+
+
+def build_config(overrides: list[str] | None = None, transform_config_cls: type | None = None) -> RunConfig:
+    """Merge ``overrides`` (dotlist) over the defaults and the preset; return a typed :class:`RunConfig`.
+
+    ``transform_config_cls`` is the selected transform's config dataclass; by default it is
+    looked up in the registry from ``transform=NAME``.
+    """
+    overrides = list(overrides or [])
+    transform, preset, rest = _split_overrides(overrides)
+    preset = preset or "cpu"
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    preset_items = [o for o in PRESETS[preset] if not o.startswith("transform=")]
+    transform = transform or "lss"
+    if transform_config_cls is None:
+        from bevkit.transforms.registry import get_transform_class
+
+        transform_config_cls = get_transform_class(transform).Config
+
+    base = OmegaConf.structured(RunConfig(transform_name=transform, preset=preset))
+    base.transform = OmegaConf.structured(transform_config_cls)
+    OmegaConf.set_struct(base, True)
+    preset_items += _transform_preset_items(transform, preset, transform_config_cls)
+    merged = base
+    for source, items in (("preset " + preset, preset_items), ("override", rest)):
+        for item in items:
+            merged = _merge_one(merged, item, source)
+    cfg = OmegaConf.to_object(merged)
+    parse_tasks(cfg.task)
+    if cfg.train.stages is not None:
+        cfg.train.stages = list(cfg.train.stages)
+    cfg.data.protocol.validate()
+    return cfg
+
+
+def _transform_preset_items(transform: str, preset: str, config_cls: type) -> list[str]:
+    # A transform may ship per-preset defaults as a ClassVar ``PRESETS = {"cpu": [...], ...}`` on its Config.
+    table = getattr(config_cls, "PRESETS", None) or {}
+    return [f"transform.{item}" for item in table.get(preset, [])]
+
+
+def _merge_one(cfg, item: str, source: str):
+    key = item.split("=", 1)[0]
+    try:
+        return OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+    except (ConfigKeyError, ConfigAttributeError):
+        keys = _valid_keys(cfg)
+        close = difflib.get_close_matches(key, keys, n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        section = key.rsplit(".", 1)[0] if "." in key else ""
+        siblings = [k for k in keys if section and k.startswith(section + ".")] or [
+            k for k in keys if "." not in k
+        ] + sorted({k.split(".")[0] + ".*" for k in keys if "." in k})
+        raise ConfigError(
+            f"unknown config key {key!r} ({source}){hint} Valid keys here: {', '.join(siblings)}"
+        ) from None
+    except ValidationError as e:
+        raise ConfigError(f"bad value in {item!r} ({source}): {e.msg if hasattr(e, 'msg') else e}") from None
+
+
+def config_to_dict(cfg: RunConfig) -> dict:
+    """Plain JSON-able dict of a run config (what checkpoints and results record)."""
+    def convert(obj):
+        if dataclasses.is_dataclass(obj):
+            return {f.name: convert(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        if isinstance(obj, (list, tuple)):
+            return [convert(v) for v in obj]
+        if isinstance(obj, dict):
+            return {k: convert(v) for k, v in obj.items()}
+        return obj
+
+    return convert(cfg)
+
+
+# Fields that change what a checkpoint's weights mean; other fields (epochs, workers) may differ on resume.
+_MODEL_DEFINING = ("transform_name", "task", "model", "transform")
+
+
+def config_fingerprint(cfg: RunConfig | dict) -> str:
+    """A short hash of the fields that define the model's architecture and outputs."""
+    d = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
+    core = {k: d.get(k) for k in _MODEL_DEFINING}
+    core["grid"] = d.get("data", {}).get("protocol", {}).get("grid")
+    blob = json.dumps(core, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
