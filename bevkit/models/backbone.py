@@ -1,0 +1,251 @@
+"""Image backbones: a timm ``features_only`` trunk and a small neck fused to one feature map.
+
+The presets are data (:data:`BACKBONE_PRESETS`): a CPU-sized default and the paper-sized
+EfficientNet-B4 and ResNet-101 trunks. Weights are never downloaded; a local timm-format
+state dict can be given instead.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import timm
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["BackbonePreset", "BACKBONE_PRESETS", "FusionNeck", "ImageBackbone", "build_backbone"]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class BackbonePreset:
+    """One named backbone configuration.
+
+    Attributes:
+        timm_name: the timm model name (built with ``features_only=True, pretrained=False``).
+        out_indices: the timm feature levels fed to the neck.
+        reductions: the stride of each of those levels, checked against timm at build time.
+        out_channels: channels of the fused feature map.
+        stride: stride of the fused map (8 by default; 16 is LSS's original stride).
+        description: one line for listings and docs.
+    """
+
+    timm_name: str
+    out_indices: tuple[int, ...]
+    reductions: tuple[int, ...]
+    out_channels: int = 64
+    stride: int = 8
+    description: str = ""
+
+
+BACKBONE_PRESETS: dict[str, BackbonePreset] = {
+    "tiny": BackbonePreset(
+        timm_name="regnetx_002",
+        out_indices=(2, 3, 4),
+        reductions=(8, 16, 32),
+        out_channels=64,
+        stride=8,
+        description="RegNetX-200MF, strides 8/16/32 fused at stride 8; the CPU default",
+    ),
+    "mobilenetv3_small": BackbonePreset(
+        timm_name="mobilenetv3_small_100",
+        out_indices=(2, 3, 4),
+        reductions=(8, 16, 32),
+        out_channels=64,
+        stride=8,
+        description="MobileNetV3-Small, strides 8/16/32 fused at stride 8; the fastest, thin stride-8 level",
+    ),
+    "efficientnet_b4": BackbonePreset(
+        timm_name="efficientnet_b4",
+        out_indices=(2, 3, 4),
+        reductions=(8, 16, 32),
+        out_channels=128,
+        stride=8,
+        description="EfficientNet-B4, strides 8/16/32 fused at stride 8 (CVT / PointBeV class)",
+    ),
+    "resnet101": BackbonePreset(
+        timm_name="resnet101",
+        out_indices=(2, 3),
+        reductions=(8, 16),
+        out_channels=128,
+        stride=8,
+        description="ResNet-101 up to layer3, strides 8/16 fused at stride 8 (Simple-BEV class)",
+    ),
+}
+
+
+def _conv_bn_relu(in_channels: int, out_channels: int, kernel_size: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, kernel_size, padding=kernel_size // 2, bias=False),
+        nn.BatchNorm2d(out_channels),
+        nn.ReLU(inplace=True),
+    )
+
+
+class FusionNeck(nn.Module):
+    """Upsample-concat-conv neck: several trunk levels -> one map at the finest level's stride.
+
+    Each level is first reduced to ``out_channels`` by a 1x1 conv (cheap at low resolution),
+    upsampled bilinearly to the finest level's size, concatenated and fused by two 3x3 convs;
+    a final linear 1x1 conv leaves the features unconstrained in sign for the view transform.
+
+    Args:
+        in_channels: channels of each input level, finest first.
+        out_channels: channels of the output map.
+    """
+
+    def __init__(self, in_channels: tuple[int, ...] | list[int], out_channels: int):
+        super().__init__()
+        self.lateral = nn.ModuleList(_conv_bn_relu(c, out_channels, 1) for c in in_channels)
+        self.fuse = nn.Sequential(
+            _conv_bn_relu(out_channels * len(in_channels), out_channels, 3),
+            _conv_bn_relu(out_channels, out_channels, 3),
+            nn.Conv2d(out_channels, out_channels, 1),
+        )
+
+    def forward(self, levels: list[torch.Tensor]) -> torch.Tensor:
+        """``levels``: finest first, ``[B, C_i, h_i, w_i]`` -> ``[B, out_channels, h_0, w_0]``."""
+        size = levels[0].shape[-2:]
+        reduced = []
+        for lateral, level in zip(self.lateral, levels, strict=True):
+            level = lateral(level)
+            if level.shape[-2:] != size:
+                level = F.interpolate(level, size=size, mode="bilinear", align_corners=False)
+            reduced.append(level)
+        return self.fuse(torch.cat(reduced, dim=1))
+
+
+class ImageBackbone(nn.Module):
+    """Per-camera image encoder: ImageNet normalisation, a timm trunk and a :class:`FusionNeck`.
+
+    Input ``[B*N, 3, H, W]`` RGB in [0, 1] (cam images, not normalised); output
+    ``[B*N, out_channels, H / stride, W / stride]``. ``H`` and ``W`` must be divisible by the
+    coarsest trunk stride, so that every level's grid lines up exactly with the output grid
+    and ``Cameras.scaled(stride)`` describes the feature map.
+
+    Attributes:
+        out_channels: channels of the output features.
+        stride: output stride; the feature-map intrinsics are ``diag(1/stride, 1/stride, 1) K``.
+        preset_name: the preset it was built from.
+    """
+
+    def __init__(self, trunk: nn.Module, neck: FusionNeck, *, stride: int, out_channels: int,
+                 coarsest_stride: int, preset_name: str):
+        super().__init__()
+        self.trunk = trunk
+        self.neck = neck
+        self.stride = stride
+        self.out_channels = out_channels
+        self.coarsest_stride = coarsest_stride
+        self.preset_name = preset_name
+        # Not persistent: constants, so checkpoints stay the trunk's and the neck's weights only.
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``[B*N, 3, H, W]`` in [0, 1] -> ``[B*N, out_channels, H / stride, W / stride]``."""
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(
+                f"ImageBackbone expects images [B*N, 3, H, W], got {tuple(images.shape)}; "
+                "flatten the batch and camera dims first (images.flatten(0, 1))"
+            )
+        height, width = images.shape[-2:]
+        if height % self.coarsest_stride or width % self.coarsest_stride:
+            raise ValueError(
+                f"image size {height}x{width} is not divisible by {self.coarsest_stride}, the coarsest "
+                f"stride of backbone '{self.preset_name}'; resize/crop to a multiple (e.g. 224x480)"
+            )
+        levels = self.trunk((images - self.mean) / self.std)
+        # Keep only the levels the neck fuses (those at or coarser than the output stride).
+        return self.neck(levels[len(levels) - len(self.neck.lateral):])
+
+    def extra_repr(self) -> str:
+        return f"preset={self.preset_name!r}, out_channels={self.out_channels}, stride={self.stride}"
+
+
+def _load_trunk_weights(trunk: nn.Module, path: str, timm_name: str) -> None:
+    """Load a local timm-format state dict (full-model keys) into a ``features_only`` trunk."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(
+            f"backbone weights file not found: {path!r}; give the path of a local timm state dict "
+            f"for '{timm_name}' (bevkit never downloads weights), or pretrained_path=None"
+        )
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    for wrapper_key in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(wrapper_key), dict):
+            state = state[wrapper_key]
+    if not isinstance(state, dict):
+        raise ValueError(f"{path!r} does not hold a state dict (got {type(state).__name__})")
+    expected = trunk.state_dict()
+    missing = sorted(k for k in expected if k not in state)
+    if missing:
+        raise ValueError(
+            f"{path!r} is not a timm '{timm_name}' state dict: {len(missing)} trunk keys missing "
+            f"(first: {missing[:3]}); save it with torch.save(timm.create_model('{timm_name}').state_dict())"
+        )
+    wrong = [k for k in expected if tuple(state[k].shape) != tuple(expected[k].shape)]
+    if wrong:
+        raise ValueError(
+            f"{path!r} has shapes that do not fit timm '{timm_name}' (e.g. {wrong[0]}: "
+            f"{tuple(state[wrong[0]].shape)} vs {tuple(expected[wrong[0]].shape)})"
+        )
+    # Keys outside the trunk (the classifier head) are dropped on purpose.
+    trunk.load_state_dict({k: state[k] for k in expected}, strict=True)
+
+
+def build_backbone(
+    name: str = "tiny",
+    *,
+    out_channels: int | None = None,
+    stride: int | None = None,
+    pretrained_path: str | None = None,
+) -> ImageBackbone:
+    """Build an :class:`ImageBackbone` from a preset of :data:`BACKBONE_PRESETS`.
+
+    Args:
+        name: preset name ("tiny", "mobilenetv3_small", "efficientnet_b4", "resnet101").
+        out_channels: channels of the fused map; None = the preset's.
+        stride: output stride, one of the preset's level strides (8 or 16); None = the
+            preset's. The neck fuses the levels at this stride and coarser.
+        pretrained_path: a local timm-format state dict of ``timm.create_model(timm_name)``
+            (loaded with ``weights_only=True``); None = random init. Nothing is downloaded.
+
+    Returns:
+        The backbone, ``[B*N, 3, H, W]`` -> ``[B*N, out_channels, H/stride, W/stride]``.
+    """
+    if name not in BACKBONE_PRESETS:
+        raise ValueError(f"unknown backbone preset {name!r}; choose one of {sorted(BACKBONE_PRESETS)}")
+    preset = BACKBONE_PRESETS[name]
+    out_channels = preset.out_channels if out_channels is None else int(out_channels)
+    stride = preset.stride if stride is None else int(stride)
+    if out_channels < 1:
+        raise ValueError(f"out_channels must be >= 1, got {out_channels}")
+    if stride not in preset.reductions:
+        raise ValueError(
+            f"stride {stride} is not available for backbone {name!r}; choose one of {list(preset.reductions)}"
+        )
+    trunk = timm.create_model(
+        preset.timm_name, pretrained=False, features_only=True, out_indices=preset.out_indices
+    )
+    reductions = tuple(trunk.feature_info.reduction())
+    if reductions != preset.reductions:
+        raise RuntimeError(
+            f"timm '{preset.timm_name}' levels {preset.out_indices} have strides {reductions}, "
+            f"the preset expects {preset.reductions}; this timm version differs, fix the preset"
+        )
+    if pretrained_path is not None:
+        _load_trunk_weights(trunk, pretrained_path, preset.timm_name)
+    first = preset.reductions.index(stride)
+    neck = FusionNeck(trunk.feature_info.channels()[first:], out_channels)
+    return ImageBackbone(
+        trunk,
+        neck,
+        stride=stride,
+        out_channels=out_channels,
+        coarsest_stride=max(preset.reductions),
+        preset_name=name,
+    )

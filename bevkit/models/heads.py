@@ -1,0 +1,80 @@
+"""Per-task BEV heads: segmentation logits, centerness logits and offsets."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["BEVHeads", "TaskHead", "SEG_PRIOR"]
+
+# Prior probability of "object" that the seg logits start at (RetinaNet's focal-loss init).
+SEG_PRIOR = 0.1
+
+
+class TaskHead(nn.Module):
+    """One task's head: a shared 3x3 conv, then 1x1 convs to seg (1), center (1) and offset (2).
+
+    ``[B, C, X, Y]`` (bev) -> ``{"seg": [B, 1, X, Y] logits, "center": [B, 1, X, Y] logits,
+    "offset": [B, 2, X, Y] cells (row, col)}``.
+    """
+
+    def __init__(self, in_channels: int, hidden_channels: int | None = None):
+        super().__init__()
+        hidden = hidden_channels or in_channels
+        self.shared = nn.Sequential(
+            nn.Conv2d(in_channels, hidden, 3, padding=1, bias=False),
+            nn.BatchNorm2d(hidden),
+            nn.ReLU(inplace=True),
+        )
+        self.seg = nn.Conv2d(hidden, 1, 1)
+        self.center = nn.Conv2d(hidden, 1, 1)
+        self.offset = nn.Conv2d(hidden, 2, 1)
+        # Start near p = SEG_PRIOR rather than 0.5: nearly all cells are background, so a 0.5
+        # start makes the summed background focal loss swamp the first updates (Lin et al. 2017).
+        prior_logit = -math.log((1.0 - SEG_PRIOR) / SEG_PRIOR)
+        nn.init.constant_(self.seg.bias, prior_logit)
+        # Centerness targets are ~0 almost everywhere too; the same low start avoids a 0.25 L2 burst.
+        nn.init.constant_(self.center.bias, prior_logit)
+        nn.init.zeros_(self.offset.bias)
+
+    def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
+        hidden = self.shared(bev)
+        return {"seg": self.seg(hidden), "center": self.center(hidden), "offset": self.offset(hidden)}
+
+
+class BEVHeads(nn.Module):
+    """One :class:`TaskHead` per task, e.g. ``("vehicle", "pedestrian", "lane")``.
+
+    ``[B, in_channels, X, Y]`` (bev) -> ``{task: {"seg": [B,1,X,Y], "center": [B,1,X,Y],
+    "offset": [B,2,X,Y]}}``. Tasks share the BEV features and have separate heads, so a
+    model can be trained on one task or several together.
+
+    Args:
+        in_channels: channels of the BEV encoder's output.
+        tasks: task names, unique, in output order.
+        hidden_channels: hidden width of each head; None = ``in_channels``.
+    """
+
+    def __init__(
+        self, in_channels: int, tasks: list[str] | tuple[str, ...], hidden_channels: int | None = None
+    ):
+        super().__init__()
+        if isinstance(tasks, str) or not tasks:
+            raise ValueError(f"BEVHeads needs a non-empty list of task names, got {tasks!r}")
+        tasks = list(tasks)
+        if len(set(tasks)) != len(tasks):
+            raise ValueError(f"BEVHeads got duplicate task names: {tasks}")
+        bad = [t for t in tasks if not isinstance(t, str) or not t or "." in t]
+        if bad:
+            raise ValueError(f"task names must be non-empty strings without '.', got {bad}")
+        self.tasks = tuple(tasks)
+        self.in_channels = in_channels
+        self.heads = nn.ModuleDict({task: TaskHead(in_channels, hidden_channels) for task in tasks})
+
+    def forward(self, bev: torch.Tensor) -> dict[str, dict[str, torch.Tensor]]:
+        """``[B, in_channels, X, Y]`` -> ``{task: {"seg", "center", "offset"}}``."""
+        if bev.dim() != 4 or bev.shape[1] != self.in_channels:
+            raise ValueError(f"BEVHeads expects [B, {self.in_channels}, X, Y], got {tuple(bev.shape)}")
+        return {task: self.heads[task](bev) for task in self.tasks}
