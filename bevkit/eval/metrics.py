@@ -1,0 +1,200 @@
+"""The stateful BEV IoU: TP, FP and FN per task and threshold, accumulated over a whole split.
+
+IoU is ``TP / (TP + FP + FN)`` over every valid cell of the split (not a mean over samples),
+with a cell predicted positive where ``sigmoid(logit) > threshold``. IoU at 0.5 is the
+headline; 0.4 and the best over the thresholds are extra, labelled columns (the best is
+chosen on the data it is reported on, so it is optimistic).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from bevkit.data.batch import TaskTargets
+
+__all__ = ["BEVIoU", "visibility_valid_mask", "threshold_key"]
+
+
+def threshold_key(threshold: float) -> str:
+    """The column name of a threshold: ``0.5 -> "iou@0.5"``."""
+    return f"iou@{threshold:g}"
+
+
+def visibility_valid_mask(visibility: torch.Tensor, min_visibility: int) -> torch.Tensor:
+    """Cells that count under ``min_visibility``: ``[B, X, Y]`` uint8 tokens -> ``[B, 1, X, Y]`` bool.
+
+    Cells of an object whose nuScenes visibility token is in ``1 .. min_visibility - 1`` are
+    ignored (neither positive nor negative); empty cells (token 0) and visible objects count.
+    """
+    if not 1 <= int(min_visibility) <= 4:
+        raise ValueError(f"min_visibility must be 1..4 (nuScenes visibility tokens), got {min_visibility}")
+    tokens = visibility.long()
+    ignored = (tokens >= 1) & (tokens < int(min_visibility))
+    return (~ignored).unsqueeze(1)
+
+
+class BEVIoU(nn.Module):
+    """BEV IoU in the style of torchmetrics: ``update`` / ``compute`` / ``reset`` / ``sync``.
+
+    States are float64 ``tp``, ``fp``, ``fn`` buffers of shape ``[T, K]`` (tasks x thresholds),
+    so the metric moves with ``.to(device)`` and round-trips through ``state_dict``.
+    Counts in float64 are exact up to 2**53 cells, far beyond any split.
+
+    Under ``torch.distributed``, :meth:`sync` all-reduces (SUM) the states once; :meth:`compute`
+    syncs a copy itself when the states are not synced yet, so every rank must call it.
+
+    Args:
+        tasks: task names, e.g. ``("vehicle",)``.
+        thresholds: probability thresholds in (0, 1); 0.5 is the headline.
+    """
+
+    def __init__(self, tasks: Sequence[str], thresholds: Sequence[float] = (0.4, 0.5)):
+        super().__init__()
+        if isinstance(tasks, str) or not tasks:
+            raise ValueError(f"BEVIoU needs a non-empty list of task names, got {tasks!r}")
+        if len(set(tasks)) != len(tasks):
+            raise ValueError(f"BEVIoU got duplicate task names: {list(tasks)}")
+        thresholds = tuple(float(t) for t in thresholds)
+        if not thresholds or any(not 0.0 < t < 1.0 for t in thresholds):
+            raise ValueError(f"BEVIoU thresholds must be probabilities in (0, 1), got {thresholds}")
+        if len(set(thresholds)) != len(thresholds):
+            raise ValueError(f"BEVIoU got duplicate thresholds: {thresholds}")
+        self.tasks = tuple(tasks)
+        self.thresholds = thresholds
+        shape = (len(self.tasks), len(self.thresholds))
+        for name in ("tp", "fp", "fn"):
+            self.register_buffer(name, torch.zeros(shape, dtype=torch.float64))
+        self._synced = False
+
+    def reset(self) -> None:
+        """Zero the states (start a new split)."""
+        for state in (self.tp, self.fp, self.fn):
+            state.zero_()
+        self._synced = False
+
+    @torch.no_grad()
+    def update(
+        self,
+        preds: Mapping[str, Mapping[str, torch.Tensor]],
+        targets: Mapping[str, TaskTargets],
+        min_visibility: int | None = None,
+    ) -> None:
+        """Accumulate one batch.
+
+        Args:
+            preds: ``{task: {"seg": [B, 1, X, Y] logits}}`` (bev); other keys are ignored.
+            targets: ``{task: TaskTargets}`` on the same grid.
+            min_visibility: None = use ``TaskTargets.valid``; else recompute the validity from
+                ``TaskTargets.visibility`` (object cells with token ``< min_visibility`` ignored).
+        """
+        if self._synced:
+            raise RuntimeError(
+                "BEVIoU.update after sync(): the states already hold every rank's sum and would be "
+                "summed again; call reset() to start a new split"
+            )
+        for index, task in enumerate(self.tasks):
+            if task not in preds or "seg" not in preds[task]:
+                raise KeyError(
+                    f"BEVIoU.update: preds has no {task!r} 'seg' logits (tasks given: {sorted(preds)})"
+                )
+            if task not in targets:
+                raise KeyError(f"BEVIoU.update: targets has no {task!r} (tasks given: {sorted(targets)})")
+            logits = preds[task]["seg"]
+            target = targets[task]
+            if logits.shape != target.seg.shape:
+                raise ValueError(
+                    f"BEVIoU.update: {task!r} seg logits {tuple(logits.shape)} vs target "
+                    f"{tuple(target.seg.shape)}; both must be [B, 1, X, Y] on the same grid"
+                )
+            if min_visibility is None:
+                valid = target.valid.bool()
+            else:
+                valid = visibility_valid_mask(target.visibility, min_visibility)
+            if valid.shape != logits.shape:
+                raise ValueError(
+                    f"BEVIoU.update: {task!r} validity mask {tuple(valid.shape)} does not match "
+                    f"the logits {tuple(logits.shape)}"
+                )
+            probs = torch.sigmoid(logits.float())
+            positive = (target.seg > 0.5) & valid
+            negative = (target.seg <= 0.5) & valid
+            for k, threshold in enumerate(self.thresholds):
+                predicted = probs > threshold
+                self.tp[index, k] += (predicted & positive).sum().to(self.tp)
+                self.fp[index, k] += (predicted & negative).sum().to(self.fp)
+                self.fn[index, k] += (~predicted & positive).sum().to(self.fn)
+
+    def _states(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if self._synced or not (dist.is_available() and dist.is_initialized()):
+            return self.tp, self.fp, self.fn
+        stacked = torch.stack([self.tp, self.fp, self.fn]).clone()
+        dist.all_reduce(stacked, op=dist.ReduceOp.SUM)
+        return stacked[0], stacked[1], stacked[2]
+
+    def sync(self, process_group=None) -> None:
+        """All-reduce (SUM) the states across ranks, in place, once; no-op when not distributed."""
+        if self._synced or not (dist.is_available() and dist.is_initialized()):
+            return
+        stacked = torch.stack([self.tp, self.fp, self.fn])
+        dist.all_reduce(stacked, op=dist.ReduceOp.SUM, group=process_group)
+        self.tp.copy_(stacked[0])
+        self.fp.copy_(stacked[1])
+        self.fn.copy_(stacked[2])
+        self._synced = True
+
+    def iou(self) -> torch.Tensor:
+        """``[T, K]`` float64 IoU; NaN where a task has no positives and no predictions."""
+        tp, fp, fn = self._states()
+        union = tp + fp + fn
+        return torch.where(union > 0, tp / union.clamp_min(1.0), torch.full_like(union, math.nan))
+
+    def compute(self) -> dict[str, dict[str, float]]:
+        """``{task: {"iou@0.4": .., "iou@0.5": .., "iou_best": .., "best_threshold": ..}}``.
+
+        ``iou_best`` is the highest IoU over the thresholds and ``best_threshold`` the
+        (lowest) threshold reaching it; both NaN for an empty class.
+        """
+        ious = self.iou().cpu()
+        result: dict[str, dict[str, float]] = {}
+        for index, task in enumerate(self.tasks):
+            row = ious[index]
+            values = {threshold_key(t): float(row[k]) for k, t in enumerate(self.thresholds)}
+            if torch.isnan(row).all():
+                values["iou_best"] = math.nan
+                values["best_threshold"] = math.nan
+            else:
+                best = int(torch.nan_to_num(row, nan=-1.0).argmax())
+                values["iou_best"] = float(row[best])
+                values["best_threshold"] = self.thresholds[best]
+            result[task] = values
+        return result
+
+    def counts(self) -> dict[str, dict[str, dict[str, int]]]:
+        """``{task: {"iou@0.5": {"tp", "fp", "fn"}}}`` integer counts, for result files."""
+        tp, fp, fn = (s.cpu() for s in self._states())
+        return {
+            task: {
+                threshold_key(t): {"tp": int(tp[i, k]), "fp": int(fp[i, k]), "fn": int(fn[i, k])}
+                for k, t in enumerate(self.thresholds)
+            }
+            for i, task in enumerate(self.tasks)
+        }
+
+    def get_extra_state(self) -> dict:
+        return {"tasks": list(self.tasks), "thresholds": list(self.thresholds), "synced": self._synced}
+
+    def set_extra_state(self, state: dict) -> None:
+        if tuple(state["tasks"]) != self.tasks or tuple(state["thresholds"]) != self.thresholds:
+            raise ValueError(
+                f"BEVIoU state is for tasks {state['tasks']} / thresholds {state['thresholds']}, this "
+                f"metric has {list(self.tasks)} / {list(self.thresholds)}; build it with the same ones"
+            )
+        self._synced = bool(state.get("synced", False))
+
+    def extra_repr(self) -> str:
+        return f"tasks={list(self.tasks)}, thresholds={list(self.thresholds)}"
