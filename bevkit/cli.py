@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="train a transform: bevkit train transform=NAME [KEY=VALUE ...]")
-    p.add_argument("overrides", nargs="*", help="config overrides, e.g. transform=lss task=vehicle train.epochs=2")
+    p.add_argument("overrides", nargs="*",
+                   help="config overrides, e.g. transform=lss task=vehicle train.epochs=2")
     p.set_defaults(func=_cmd_train)
 
     data = sub.add_parser("data", help="the synthetic world and data pictures").add_subparsers(

@@ -22,6 +22,7 @@ from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
 from bevkit.data.protocol import Protocol
+from bevkit.geometry import BEVGrid
 
 __all__ = [
     "ConfigError",
@@ -58,6 +59,7 @@ class DataConfig:
     max_train_samples: int | None = None
     max_val_samples: int | None = None
     protocol: Protocol = field(default_factory=Protocol)
+    grid: BEVGrid = field(default_factory=BEVGrid)
 
 
 @dataclass
@@ -247,6 +249,6 @@ def config_fingerprint(cfg: RunConfig | dict) -> str:
     """A short hash of the fields that define the model's architecture and outputs."""
     d = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
     core = {k: d.get(k) for k in _MODEL_DEFINING}
-    core["grid"] = d.get("data", {}).get("protocol", {}).get("grid")
+    core["grid"] = d.get("data", {}).get("grid")
     blob = json.dumps(core, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:12]

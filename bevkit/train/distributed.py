@@ -37,7 +37,8 @@ def select_device(spec: str, local_rank: int = 0) -> torch.device:
         return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
     device = torch.device(spec)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"train.device={spec} but CUDA is not available here; use train.device=cpu or auto")
+        raise RuntimeError(f"train.device={spec} but CUDA is not available here; "
+                           "use train.device=cpu or auto")
     return device
 
 

@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import torch
 
-__all__ = ["resolve_stages", "configure_stage", "apply_frozen_modes", "lr_for"]
+__all__ = ["resolve_stages", "configure_stage", "apply_frozen_modes"]
 
 
 def resolve_stages(stages, train_cfg) -> list:
@@ -24,28 +24,18 @@ def resolve_stages(stages, train_cfg) -> list:
     names = [s.name for s in filled]
     unknown = [n for n in train_cfg.stages if n not in names]
     if unknown:
-        raise ValueError(f"train.stages names unknown stage(s) {unknown}; this transform's stages are {names}")
+        raise ValueError(f"train.stages names unknown stage(s) {unknown}; "
+                         f"this transform's stages are {names}")
     chosen = [s for s in filled if s.name in train_cfg.stages]
     if not chosen:
         raise ValueError(f"train.stages is empty; choose from {names}")
     return chosen
 
 
-def _matches(name: str, prefix: str) -> bool:
-    return name == prefix or name.startswith(prefix + ".")
-
-
-def lr_for(param_name: str, lr_table: dict[str, float]) -> float:
-    """The learning rate of a parameter: the longest matching module prefix wins, else ``default``."""
-    best, best_len = lr_table["default"], -1
-    for prefix, lr in lr_table.items():
-        if prefix != "default" and _matches(param_name, prefix) and len(prefix) > best_len:
-            best, best_len = lr, len(prefix)
-    return best
-
-
 def configure_stage(model: torch.nn.Module, stage) -> list[dict]:
     """Freeze everything outside ``stage.trainable`` and group the rest by learning rate.
+
+    ``stage`` must be resolved (:func:`resolve_stages`): every learning rate is a number.
 
     Returns AdamW parameter groups, one per learning rate. Call :func:`apply_frozen_modes`
     after every ``model.train()`` so frozen modules also keep their batch-norm statistics.
@@ -53,10 +43,10 @@ def configure_stage(model: torch.nn.Module, stage) -> list[dict]:
     groups: dict[float, list] = {}
     n_train = 0
     for name, p in model.named_parameters():
-        trainable = any(_matches(name, pre) for pre in stage.trainable)
+        trainable = stage.is_trainable(name)
         p.requires_grad_(trainable)
         if trainable:
-            groups.setdefault(lr_for(name, stage.lr), []).append(p)
+            groups.setdefault(stage.lr_for(name), []).append(p)
             n_train += 1
     if n_train == 0:
         raise ValueError(f"stage {stage.name!r} trains nothing: no parameter matches {stage.trainable}")

@@ -74,6 +74,7 @@ def build_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version
         version=version,
         split=split,
         protocol=cfg.data.protocol,
+        grid=cfg.data.grid,
         tasks=cfg.tasks,
         augment=train and cfg.data.augment,
         depth_source=cfg.data.depth_source,
@@ -94,7 +95,7 @@ def build_model(cfg: RunConfig):
         feature_stride=cfg.model.feature_stride,
         bev_width=cfg.model.bev_width,
         tasks=cfg.tasks,
-        grid=cfg.data.protocol.bev_grid(),
+        grid=cfg.data.grid,
     )
 
 
@@ -182,7 +183,8 @@ class Trainer:
         self.model = build_model(cfg).to(self.device)
         self.stages = resolve_stages(self.model.view_transform.stages(), cfg.train)
         self.use_amp = cfg.train.amp == "auto" and self.device.type == "cuda"
-        self.amp_dtype = (torch.bfloat16 if self.use_amp and torch.cuda.is_bf16_supported() else torch.float16)
+        bf16 = self.use_amp and torch.cuda.is_bf16_supported()
+        self.amp_dtype = torch.bfloat16 if bf16 else torch.float16
         self.metric_logger = MetricLogger(self.run_dir, self.dist.is_main, cfg.train.tensorboard)
 
     def _loader(self, dataset, *, shuffle: bool, epoch: int, start: int, seed_offset: int = 0):
@@ -303,7 +305,8 @@ class Trainer:
         if cfg.train.progress and self.dist.is_main:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=steps_per_epoch, initial=skip // cfg.train.accumulate, desc=f"{stage.name} {epoch + 1}/{stage.epochs}",
+            bar = tqdm(total=steps_per_epoch, initial=skip // cfg.train.accumulate,
+                       desc=f"{stage.name} {epoch + 1}/{stage.epochs}",
                        unit="step", dynamic_ncols=True, file=sys.stderr)
         state.update(epoch=epoch, batch_in_epoch=skip, step=step)
         t_last, n_samples = time.time(), 0
@@ -385,7 +388,7 @@ class Trainer:
                 "transform": self.cfg.transform_name,
                 "config": config_to_dict(self.cfg),
                 "fingerprint": self.fingerprint,
-                "protocol": self.cfg.data.protocol.as_dict(),
+                "protocol": {**self.cfg.data.protocol.as_dict(), "grid": self.cfg.data.grid.as_dict()},
                 "stage": stage.name,
                 "stage_index": si,
                 "epoch": epoch,
