@@ -191,10 +191,12 @@ class Trainer:
         sampler = ShardedEpochSampler(len(dataset), shuffle=shuffle, seed=self.cfg.train.seed + seed_offset,
                                       rank=self.dist.rank, world_size=self.dist.world_size)
         sampler.set_epoch(epoch, start)
+        # A private generator: worker seeds follow (seed, epoch), and the global RNG is left untouched.
+        generator = torch.Generator().manual_seed(self.cfg.train.seed * 7919 + epoch + seed_offset)
         return DataLoader(dataset, batch_size=self.cfg.data.batch_size, sampler=sampler,
                           num_workers=self.cfg.data.num_workers, collate_fn=collate_samples,
                           persistent_workers=False, pin_memory=self.device.type == "cuda",
-                          worker_init_fn=_seed_worker, drop_last=False)
+                          worker_init_fn=_seed_worker, generator=generator, drop_last=False)
 
     # --------------------------------------------------------------- training
     def fit(self) -> TrainResult:
@@ -272,7 +274,8 @@ class Trainer:
                                          optimizer, scheduler, scaler, state)
             except KeyboardInterrupt:
                 path = self._save(stage, si, state["epoch"], state["batch_in_epoch"], state["step"],
-                                  optimizer, scheduler, scaler, finished=False, metrics=last_metrics)
+                                  optimizer, scheduler, scaler, finished=False, metrics=last_metrics,
+                                  rng=state.get("rng"))
                 self.log(f"bevkit: interrupted; checkpoint saved to {path}. Run the same command to resume.")
                 raise
             finished = epoch + 1 == stage.epochs
@@ -316,6 +319,8 @@ class Trainer:
             if i >= steps_per_epoch * accum:
                 break
             batch = batch.to(self.device, non_blocking=True)
+            if (i - skip) % accum == 0:
+                state["rng"] = rng_state()  # an interrupt resumes this step with the same randomness
             with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.use_amp):
                 out = train_model(batch)
                 loss, parts = compute_loss(out, batch, stage.objective)
@@ -381,7 +386,7 @@ class Trainer:
         return values
 
     def _save(self, stage, si, epoch, batch_in_epoch, step, optimizer, scheduler, scaler, *, finished,
-              metrics) -> Path:
+              metrics, rng=None) -> Path:
         path = self.run_dir / "checkpoints" / "last.pt"
         if self.dist.is_main:
             save_checkpoint(path, {
@@ -399,7 +404,7 @@ class Trainer:
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
                 "scaler": scaler.state_dict() if scaler.is_enabled() else {},
-                "rng": rng_state(),
+                "rng": rng if rng is not None else rng_state(),
                 "metrics": _plain(metrics),
             })
         if self.dist.enabled:

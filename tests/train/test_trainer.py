@@ -1,0 +1,102 @@
+"""The trainer through its public interface, on a tiny synthetic world."""
+
+import csv
+
+import pytest
+import torch
+
+from bevkit.config import build_config
+from bevkit.train import trainer as trainer_mod
+from bevkit.train.checkpoint import CheckpointError, load_checkpoint
+from bevkit.train.trainer import Trainer, TrainingDiverged
+
+
+def make_cfg(world, out, *extra):
+    return build_config([
+        "transform=lss", f"data.root={world}", "data.version=v1.0-bevkit-synth",
+        "data.batch_size=1", "data.num_workers=0", "data.augment=false", "data.max_train_samples=2",
+        "data.max_val_samples=2", "data.protocol.input_size=[96,160]", "model.bev_width=16",
+        "model.feature_channels=16", "data.grid.x_bounds=[-25,25]", "data.grid.y_bounds=[-25,25]",
+        "train.tensorboard=false", "train.progress=false", "train.log_every=1", f"train.out_dir={out}",
+        "train.schedule=constant", "train.lr=3e-3", *extra,
+    ])
+
+
+def read_losses(run_dir):
+    with open(run_dir / "metrics.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["split"] == "train" and r["name"] == "loss"]
+    return [float(r["value"]) for r in rows]
+
+
+def test_short_run_lowers_loss_and_writes_checkpoint(tiny_world, tmp_path):
+    cfg = make_cfg(tiny_world, tmp_path / "run", "train.epochs=8")
+    result = Trainer(cfg, log=lambda m: None).fit()
+    losses = read_losses(tmp_path / "run")
+    assert len(losses) == 16
+    assert sum(losses[-4:]) / 4 < 0.8 * sum(losses[:4]) / 4, losses  # overfits two samples
+    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["step"] == 16 and ckpt["finished_stage"] and ckpt["transform"] == "lss"
+    assert ckpt["protocol"]["min_visibility"] == 2
+    assert "vehicle" in result.metrics["train"]
+    assert (tmp_path / "run" / "checkpoints" / "stage-train.pt").is_file()
+
+
+def test_resume_after_interrupt_matches_uninterrupted_run(tiny_world, tmp_path, monkeypatch):
+    straight = make_cfg(tiny_world, tmp_path / "a", "train.epochs=2")
+    Trainer(straight, log=lambda m: None).fit()
+
+    cfg = make_cfg(tiny_world, tmp_path / "b", "train.epochs=2")
+    real = trainer_mod.compute_loss
+    calls = {"n": 0}
+
+    def interrupt_at_third(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_mod, "compute_loss", interrupt_at_third)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, log=lambda m: None).fit()
+    saved = torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=True)
+    assert saved["step"] == 2 and saved["epoch"] == 1 and saved["batch_in_epoch"] == 0
+    monkeypatch.setattr(trainer_mod, "compute_loss", real)
+    result = Trainer(cfg, log=lambda m: None).fit()
+    assert result.steps == 4
+    a = torch.load(tmp_path / "a" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], msg=f"weights differ at {k}")
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_world, tmp_path, monkeypatch):
+    cfg = make_cfg(tiny_world, tmp_path / "run", "train.epochs=3")
+    real = trainer_mod.compute_loss
+    calls = {"n": 0}
+
+    def nan_in_second_epoch(*args, **kwargs):
+        calls["n"] += 1
+        loss, parts = real(*args, **kwargs)
+        if calls["n"] == 3:
+            loss = loss * float("nan")
+            parts["loss"] = float("nan")
+        return loss, parts
+
+    monkeypatch.setattr(trainer_mod, "compute_loss", nan_in_second_epoch)
+    with pytest.raises(TrainingDiverged, match="loss became nan.*Last good checkpoint"):
+        Trainer(cfg, log=lambda m: None).fit()
+    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["step"] == 2 and ckpt["epoch"] == 1
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
+
+
+def test_checkpoint_of_another_config_is_a_clear_error(tiny_world, tmp_path):
+    cfg = make_cfg(tiny_world, tmp_path / "run", "train.epochs=1")
+    Trainer(cfg, log=lambda m: None).fit()
+    other = make_cfg(tiny_world, tmp_path / "run", "train.epochs=2", "model.bev_width=8")
+    with pytest.raises(CheckpointError, match="another model configuration"):
+        Trainer(other, log=lambda m: None).fit()
+    with pytest.raises(CheckpointError, match="of transform 'lss', not 'simplebev'"):
+        load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", expect_transform="simplebev")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
