@@ -1,0 +1,227 @@
+"""The interface every view transform implements, built-in or plugin.
+
+A view transform turns per-camera image features ``[B, N, C, h, w]`` (cam) into BEV
+features ``[B, C', X, Y]`` on a :class:`~bevkit.geometry.BEVGrid` (bev: rows front to back,
+columns left to right). It knows no trainer and no CLI: the trainer reads its
+:meth:`ViewTransform.stages` and its :attr:`TransformOutput.losses`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from torch import Tensor, nn
+
+from bevkit.geometry import BEVGrid, Cameras
+
+__all__ = [
+    "OBJECTIVES",
+    "STANDARD_PREFIXES",
+    "Stage",
+    "TransformInputs",
+    "TransformOutput",
+    "ViewTransform",
+    "TransformConfigError",
+]
+
+# What a stage optimises: the BEV loss, the transform's own losses, or both summed.
+OBJECTIVES = ("bev", "transform", "bev+transform")
+# The four children of BEVModel; stage prefixes start with one of them.
+STANDARD_PREFIXES = ("backbone", "view_transform", "bev_encoder", "heads")
+
+
+class TransformConfigError(ValueError):
+    """A transform config has an unknown key or a value of the wrong kind."""
+
+
+@dataclass
+class Stage:
+    """One training stage of a transform's schedule.
+
+    Attributes:
+        name: ``"train"`` for the baselines; Splat2BEV uses ``"pretrain"``, ``"head"``, ``"joint"``.
+        trainable: module-name prefixes inside :class:`~bevkit.transforms.bev_model.BEVModel`
+            that train in this stage (``"backbone"``, ``"view_transform"``,
+            ``"view_transform.<sub>"``, ``"bev_encoder"``, ``"heads"``); all others are frozen.
+        lr: prefix -> learning rate; the longest matching prefix wins and ``"default"`` covers
+            the rest. ``None`` means "the trainer's learning rate".
+        epochs: epochs of this stage; ``None`` means "the trainer's epoch count".
+        objective: ``"bev"`` (L_BEV), ``"transform"`` (the transform's own losses only) or
+            ``"bev+transform"``.
+    """
+
+    name: str
+    trainable: tuple[str, ...]
+    lr: dict[str, float | None] = field(default_factory=lambda: {"default": None})
+    epochs: int | None = None
+    objective: str = "bev"
+
+    def __post_init__(self) -> None:
+        self.trainable = tuple(self.trainable)
+        if not self.trainable:
+            raise ValueError(f"Stage {self.name!r} trains nothing: "
+                             "give at least one module prefix in trainable")
+        for prefix in (*self.trainable, *(k for k in self.lr if k != "default")):
+            if prefix.split(".")[0] not in STANDARD_PREFIXES:
+                raise ValueError(f"Stage {self.name!r}: prefix {prefix!r} does not start with one of "
+                                 f"{', '.join(STANDARD_PREFIXES)}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"Stage {self.name!r}: objective must be one of {OBJECTIVES}, "
+                             f"got {self.objective!r}")
+        if self.epochs is not None and self.epochs < 1:
+            raise ValueError(f"Stage {self.name!r}: epochs must be >= 1 (or None for the trainer's), "
+                             f"got {self.epochs}")
+
+    def lr_for(self, parameter_name: str) -> float | None:
+        """The learning rate of a parameter named ``parameter_name`` in BEVModel (longest prefix wins)."""
+        best, best_len = self.lr.get("default"), -1
+        for prefix, lr in self.lr.items():
+            if prefix == "default":
+                continue
+            matches = parameter_name == prefix or parameter_name.startswith(prefix + ".")
+            if matches and len(prefix) > best_len:
+                best, best_len = lr, len(prefix)
+        return best
+
+    def is_trainable(self, parameter_name: str) -> bool:
+        """Whether the parameter ``parameter_name`` of BEVModel trains in this stage."""
+        return any(parameter_name == p or parameter_name.startswith(p + ".") for p in self.trainable)
+
+
+@dataclass
+class TransformInputs:
+    """What a view transform receives.
+
+    Attributes:
+        features: ``[B, N, C, h, w]`` image features of the shared backbone (cam).
+        cameras: the rig scaled to the feature resolution (``Cameras.scaled(stride)``):
+            ``intrinsics [B, N, 3, 3]`` map cam points to feature-map pixels.
+        image_cameras: the rig at the image resolution.
+        grid: the BEV grid of the output.
+        images: ``[B, N, 3, H, W]`` in [0, 1]; filled only when the transform sets ``needs_images``.
+        depth: ``[B, N, 1, H, W]`` reference z-depth in metres, when the data provides it.
+        depth_valid: ``[B, N, 1, H, W]`` bool, where ``depth`` is measured.
+    """
+
+    features: Tensor
+    cameras: Cameras
+    image_cameras: Cameras
+    grid: BEVGrid
+    images: Tensor | None = None
+    depth: Tensor | None = None
+    depth_valid: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.features.dim() != 5:
+            raise ValueError("TransformInputs.features must be [B, N, C, h, w], "
+                             f"got {tuple(self.features.shape)}")
+        B, N = self.features.shape[:2]
+        if tuple(self.cameras.intrinsics.shape[:2]) != (B, N):
+            raise ValueError(f"TransformInputs: features have B, N = {B}, {N} but cameras have "
+                             f"{tuple(self.cameras.intrinsics.shape[:2])}")
+
+
+@dataclass
+class TransformOutput:
+    """What a view transform returns.
+
+    Attributes:
+        bev: ``[B, C_out, X, Y]`` BEV features on the grid (rows front to back, cols left to right).
+        aux: tensors for pictures and diagnostics (never optimised directly).
+        losses: the transform's own loss terms, already weighted; the trainer sums them when
+            the stage objective includes ``"transform"``.
+    """
+
+    bev: Tensor
+    aux: dict[str, Tensor] = field(default_factory=dict)
+    losses: dict[str, Tensor] = field(default_factory=dict)
+
+
+class ViewTransform(nn.Module):
+    """Base class of every view transform.
+
+    A subclass sets the class metadata, a ``Config`` dataclass of hyper-parameters with
+    defaults (OmegaConf-friendly field types), ``out_channels`` in ``__init__`` and
+    implements :meth:`forward`. It is built as ``cls(config, in_channels=C, grid=grid)``.
+
+    Class attributes:
+        name: the registry name, e.g. ``"lss"``.
+        description: one line for ``bevkit transforms list``.
+        paper_url: where the method is described.
+        Config: the hyper-parameter dataclass.
+        needs_images: ``True`` if :attr:`TransformInputs.images` must be filled.
+    """
+
+    name: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    paper_url: ClassVar[str] = ""
+    Config: ClassVar[type] = None  # type: ignore[assignment]
+    needs_images: ClassVar[bool] = False
+
+    def __init__(self, config: Any = None, *, in_channels: int, grid: BEVGrid) -> None:
+        super().__init__()
+        self.config = self.make_config(config)
+        if in_channels < 1:
+            raise ValueError(f"{type(self).__name__}: in_channels must be >= 1, got {in_channels}")
+        self.in_channels = int(in_channels)
+        self.grid = grid
+        self.out_channels: int = 0
+
+    # ----------------------------------------------------------------- config
+    @classmethod
+    def make_config(cls, config: Any = None) -> Any:
+        """Turn ``None`` (defaults), a dict of overrides or a ``Config`` instance into a ``Config``.
+
+        Unknown keys are an error that names the valid ones, never a silent default.
+        """
+        if cls.Config is None or not dataclasses.is_dataclass(cls.Config):
+            raise TypeError(f"{cls.__name__}.Config must be a dataclass of hyper-parameters")
+        if config is None:
+            return cls.Config()
+        if isinstance(config, cls.Config):
+            return config
+        if dataclasses.is_dataclass(config):
+            config = dataclasses.asdict(config)
+        if not isinstance(config, dict):
+            try:  # an OmegaConf DictConfig or any mapping
+                config = dict(config)
+            except (TypeError, ValueError):
+                raise TransformConfigError(
+                    f"{cls.__name__}: config must be None, a dict or a {cls.__name__}.Config, "
+                    f"got {type(config).__name__}") from None
+        valid = [f.name for f in dataclasses.fields(cls.Config)]
+        unknown = sorted(set(config) - set(valid))
+        if unknown:
+            raise TransformConfigError(f"{cls.__name__}: unknown config key(s) {unknown}; "
+                                       f"valid keys: {valid}")
+        return cls.Config(**config)
+
+    # ----------------------------------------------------------------- schedule
+    def stages(self) -> list[Stage]:
+        """The training schedule: one stage training everything at the trainer's lr and epochs."""
+        return [Stage("train", trainable=STANDARD_PREFIXES, lr={"default": None}, epochs=None)]
+
+    # ----------------------------------------------------------------- forward
+    def forward(self, inputs: TransformInputs) -> TransformOutput:  # pragma: no cover - abstract
+        raise NotImplementedError(f"{type(self).__name__} must implement forward(inputs) -> TransformOutput")
+
+    def check_inputs(self, inputs: TransformInputs) -> None:
+        """Raise a clear error when the features or images do not fit this transform."""
+        C = inputs.features.shape[2]
+        if C != self.in_channels:
+            raise ValueError(f"{type(self).__name__} was built for {self.in_channels} feature channels "
+                             f"but got features {tuple(inputs.features.shape)}")
+        if self.needs_images and inputs.images is None:
+            raise ValueError(f"{type(self).__name__} needs the images: fill TransformInputs.images")
+
+    # ----------------------------------------------------------------- display
+    @classmethod
+    def metadata(cls) -> dict[str, str]:
+        return {"name": cls.name, "description": cls.description, "paper_url": cls.paper_url}
+
+    def extra_repr(self) -> str:
+        return (f"name={self.name!r}, description={self.description!r}, paper_url={self.paper_url!r}, "
+                f"in_channels={self.in_channels}, out_channels={self.out_channels}")
+

@@ -1,0 +1,275 @@
+"""The lazy registry of view transforms: built-ins by ``"module:Class"`` string, plugins by entry point.
+
+Nothing is imported until a transform is selected: listing reads only the static table
+below and the entry-point metadata of installed distributions. Third-party transforms
+declare themselves in the entry-point group ``bevkit.transforms``::
+
+    [project.entry-points."bevkit.transforms"]
+    ipm = "bevkit_plugins.ipm:IPMTransform"
+
+Set ``BEVKIT_DISABLE_PLUGIN_AUTOLOAD=1`` to ignore every entry point.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import importlib.metadata
+import os
+import sys
+import warnings
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from .base import ViewTransform
+
+__all__ = [
+    "BUILTIN_TRANSFORMS",
+    "BUILTIN_DESCRIPTIONS",
+    "ENTRY_POINT_GROUP",
+    "DISABLE_AUTOLOAD_ENV",
+    "TransformInfo",
+    "TransformCheck",
+    "TransformRegistryError",
+    "UnknownTransformError",
+    "PluginLoadError",
+    "NotATransformError",
+    "PluginWarning",
+    "available_transforms",
+    "transform_names",
+    "get_transform_class",
+    "check_transforms",
+    "plugins_disabled",
+]
+
+BUILTIN_TRANSFORMS: dict[str, str] = {
+    "lss": "bevkit.transforms.lss:LSSTransform",
+    "simplebev": "bevkit.transforms.simplebev:SimpleBEVTransform",
+    "splat2bev": "bevkit.transforms.splat2bev:Splat2BEVTransform",
+}
+# Static so that listing imports nothing; each class carries the same text as its `description`.
+BUILTIN_DESCRIPTIONS: dict[str, str] = {
+    "lss": "Lift-Splat-Shoot: per-pixel depth distribution times context, sum-pooled into BEV pillars",
+    "simplebev": "Simple-BEV: voxel centres projected into every camera, bilinear sampling, "
+                 "masked mean, Z into channels",
+    "splat2bev": "Splat2BEV: 3D Gaussians from the images, rasterised top-down into BEV features",
+}
+ENTRY_POINT_GROUP = "bevkit.transforms"
+DISABLE_AUTOLOAD_ENV = "BEVKIT_DISABLE_PLUGIN_AUTOLOAD"
+
+
+class TransformRegistryError(Exception):
+    """Base class of the registry's errors."""
+
+
+class UnknownTransformError(TransformRegistryError, LookupError):
+    """No transform of that name is registered."""
+
+
+class PluginLoadError(TransformRegistryError, ImportError):
+    """A registered transform could not be imported."""
+
+
+class NotATransformError(TransformRegistryError, TypeError):
+    """A registered target is not a ViewTransform subclass."""
+
+
+class PluginWarning(UserWarning):
+    """A plugin entry point is broken; the other transforms still work."""
+
+
+@dataclass(frozen=True)
+class TransformInfo:
+    """One registered transform, known without importing it.
+
+    Attributes:
+        name: the registry name, as given to ``transform=NAME``.
+        origin: ``"builtin"`` or ``"plugin:<distribution>"``.
+        target: ``"module:Class"``.
+        description: a static one-liner (for plugins, the distribution's summary).
+    """
+
+    name: str
+    origin: str
+    target: str
+    description: str
+
+    @property
+    def distribution(self) -> str | None:
+        return self.origin.split(":", 1)[1] if self.origin.startswith("plugin:") else None
+
+
+class TransformCheck(NamedTuple):
+    """The outcome of importing one transform: ``error`` is ``""`` when ``ok``."""
+
+    name: str
+    ok: bool
+    error: str
+
+
+def plugins_disabled() -> bool:
+    """Whether ``BEVKIT_DISABLE_PLUGIN_AUTOLOAD`` turns entry points off."""
+    return os.environ.get(DISABLE_AUTOLOAD_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+# --------------------------------------------------------------------------- discovery
+def _entry_point_infos() -> list[TransformInfo]:
+    """Plugin infos from entry-point metadata, warning (not failing) on broken ones. Imports nothing."""
+    if plugins_disabled():
+        return []
+    infos: dict[str, TransformInfo] = {}
+    try:
+        eps = importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
+    except Exception as err:  # a corrupt dist-info must not take the built-ins down
+        warnings.warn(f"could not read the {ENTRY_POINT_GROUP!r} entry points: {err}", PluginWarning,
+                      stacklevel=3)
+        return []
+    for ep in sorted(eps, key=lambda e: (e.name, _distribution_name(e))):
+        dist = _distribution_name(ep)
+        where = f"entry point {ep.name!r} of distribution {dist!r}"
+        if ep.name in BUILTIN_TRANSFORMS:
+            warnings.warn(f"{where} is ignored: {ep.name!r} is a built-in transform; rename the entry point",
+                          PluginWarning, stacklevel=3)
+            continue
+        if ep.name in infos:
+            warnings.warn(f"{where} is ignored: {ep.name!r} is already provided by "
+                          f"{infos[ep.name].origin}; uninstall one of them", PluginWarning, stacklevel=3)
+            continue
+        module, _, attr = ep.value.partition(":")
+        if not module or not attr or " " in ep.value.strip():
+            warnings.warn(f"{where} has value {ep.value!r}, expected 'module:Class'; it cannot be loaded",
+                          PluginWarning, stacklevel=3)
+        elif not _module_findable(module.strip()):
+            warnings.warn(f"{where} points to module {module!r}, which is not installed; "
+                          f"reinstall {dist!r} (selecting {ep.name!r} will fail)", PluginWarning,
+                          stacklevel=3)
+        infos[ep.name] = TransformInfo(ep.name, f"plugin:{dist}", ep.value.strip(), _distribution_summary(ep))
+    return list(infos.values())
+
+
+def _distribution_name(ep: importlib.metadata.EntryPoint) -> str:
+    dist = getattr(ep, "dist", None)
+    name = dist.metadata.get("Name") if dist is not None else None
+    return name or "<unknown distribution>"
+
+
+def _distribution_summary(ep: importlib.metadata.EntryPoint) -> str:
+    dist = getattr(ep, "dist", None)
+    return (dist.metadata.get("Summary") or "") if dist is not None else ""
+
+
+def _module_findable(module: str) -> bool:
+    """Whether ``module`` can be found by the import system, without executing any of it."""
+    path = None
+    parts = module.split(".")
+    for i in range(len(parts)):
+        fullname = ".".join(parts[: i + 1])
+        loaded = sys.modules.get(fullname)
+        if loaded is not None:
+            path = getattr(loaded, "__path__", None)
+        else:
+            spec = None
+            for finder in sys.meta_path:
+                find_spec = getattr(finder, "find_spec", None)
+                if find_spec is None:
+                    continue
+                try:
+                    spec = find_spec(fullname, path)
+                except Exception:  # a finder that chokes on a name means "not here"
+                    spec = None
+                if spec is not None:
+                    break
+            if spec is None:
+                return False
+            path = spec.submodule_search_locations
+        if path is None and i < len(parts) - 1:
+            return False  # a parent that is a plain module cannot hold submodules
+    return True
+
+
+def available_transforms() -> list[TransformInfo]:
+    """Every registered transform, built-ins first, without importing any of them."""
+    builtins = [TransformInfo(name, "builtin", target, BUILTIN_DESCRIPTIONS.get(name, ""))
+                for name, target in BUILTIN_TRANSFORMS.items()]
+    return builtins + _entry_point_infos()
+
+
+def transform_names() -> list[str]:
+    """The names of :func:`available_transforms`."""
+    return [info.name for info in available_transforms()]
+
+
+# --------------------------------------------------------------------------- selection
+def _find(name: str) -> TransformInfo:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PluginWarning)  # selection raises its own clear error instead
+        infos = available_transforms()
+    for info in infos:
+        if info.name == name:
+            return info
+    names = [info.name for info in infos]
+    close = difflib.get_close_matches(name, names, n=1, cutoff=0.5)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    disabled = (f" (plugins are off because {DISABLE_AUTOLOAD_ENV} is set)" if plugins_disabled() else "")
+    raise UnknownTransformError(f"unknown transform {name!r}: {hint}available: {', '.join(names)}{disabled}")
+
+
+def _load_target(target: str, origin: str) -> type:
+    module_name, _, attr = target.partition(":")
+    who = (f"distribution {origin.split(':', 1)[1]!r}" if origin.startswith("plugin:")
+           else "bevkit (built-in)" if origin == "builtin" else origin)
+    if not module_name or not attr:
+        raise PluginLoadError(f"transform target {target!r} of {who} is not of the form 'module:Class'")
+    try:
+        obj = importlib.import_module(module_name.strip())
+    except Exception as err:
+        raise PluginLoadError(f"could not import {module_name!r} for transform target {target!r} of {who}: "
+                              f"{type(err).__name__}: {err}") from err
+    for part in attr.strip().split("."):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            raise PluginLoadError(f"module {module_name!r} of {who} has no attribute {attr!r} "
+                                  f"(transform target {target!r})") from None
+    return obj
+
+
+def get_transform_class(name: str) -> type[ViewTransform]:
+    """The class of the transform ``name``, importing only that one.
+
+    ``name`` is a registered name (``"lss"``) or a direct ``"module:Class"`` target.
+
+    Raises:
+        UnknownTransformError: no such name; the message suggests the closest one and lists all.
+        PluginLoadError: the module failed to import; the message names the distribution.
+        NotATransformError: the target is not a ``ViewTransform`` subclass.
+    """
+    if not isinstance(name, str) or not name.strip():
+        raise UnknownTransformError(f"transform name must be a non-empty string, got {name!r}; "
+                                    f"available: {', '.join(transform_names())}")
+    name = name.strip()
+    if ":" in name:
+        info = TransformInfo(name, "direct", name, "")
+    else:
+        info = _find(name)
+    cls = _load_target(info.target, info.origin)
+    if not (isinstance(cls, type) and issubclass(cls, ViewTransform)):
+        raise NotATransformError(f"transform {info.name!r} ({info.target}, {info.origin}) is {cls!r}, "
+                                 "not a subclass of bevkit.transforms.ViewTransform")
+    if cls.Config is None:
+        raise NotATransformError(f"transform {info.name!r} ({info.target}) has no Config dataclass")
+    return cls
+
+
+def check_transforms() -> list[TransformCheck]:
+    """Import every registered transform and report which load; failures also warn, never raise."""
+    results = []
+    for info in available_transforms():
+        try:
+            get_transform_class(info.name)
+        except TransformRegistryError as err:
+            warnings.warn(str(err), PluginWarning, stacklevel=2)
+            results.append(TransformCheck(info.name, False, str(err)))
+        else:
+            results.append(TransformCheck(info.name, True, ""))
+    return results
