@@ -50,7 +50,7 @@ class BEVIoU(nn.Module):
 
     Args:
         tasks: task names, e.g. ``("vehicle",)``.
-        thresholds: probability thresholds in (0, 1); 0.5 is the headline.
+        thresholds: probability thresholds in (0, 1), kept sorted ascending; 0.5 is the headline.
     """
 
     def __init__(self, tasks: Sequence[str], thresholds: Sequence[float] = (0.4, 0.5)):
@@ -59,7 +59,7 @@ class BEVIoU(nn.Module):
             raise ValueError(f"BEVIoU needs a non-empty list of task names, got {tasks!r}")
         if len(set(tasks)) != len(tasks):
             raise ValueError(f"BEVIoU got duplicate task names: {list(tasks)}")
-        thresholds = tuple(float(t) for t in thresholds)
+        thresholds = tuple(sorted(float(t) for t in thresholds))
         if not thresholds or any(not 0.0 < t < 1.0 for t in thresholds):
             raise ValueError(f"BEVIoU thresholds must be probabilities in (0, 1), got {thresholds}")
         if len(set(thresholds)) != len(thresholds):

@@ -133,8 +133,16 @@ class ImageBackbone(nn.Module):
         preset_name: the preset it was built from.
     """
 
-    def __init__(self, trunk: nn.Module, neck: FusionNeck, *, stride: int, out_channels: int,
-                 coarsest_stride: int, preset_name: str):
+    def __init__(
+        self,
+        trunk: nn.Module,
+        neck: FusionNeck,
+        *,
+        stride: int,
+        out_channels: int,
+        coarsest_stride: int,
+        preset_name: str,
+    ):
         super().__init__()
         self.trunk = trunk
         self.neck = neck
@@ -161,7 +169,7 @@ class ImageBackbone(nn.Module):
             )
         levels = self.trunk((images - self.mean) / self.std)
         # Keep only the levels the neck fuses (those at or coarser than the output stride).
-        return self.neck(levels[len(levels) - len(self.neck.lateral):])
+        return self.neck(levels[len(levels) - len(self.neck.lateral) :])
 
     def extra_repr(self) -> str:
         return f"preset={self.preset_name!r}, out_channels={self.out_channels}, stride={self.stride}"

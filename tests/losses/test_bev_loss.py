@@ -82,10 +82,14 @@ def test_custom_weights_and_mean_over_tasks():
     preds, targets = hand_case()
     # A second task without objects: its offset term is 0 by definition.
     empty_preds = {
-        "seg": torch.zeros(1, 1, 2, 2), "center": torch.zeros(1, 1, 2, 2), "offset": torch.ones(1, 2, 2, 2)
+        "seg": torch.zeros(1, 1, 2, 2),
+        "center": torch.zeros(1, 1, 2, 2),
+        "offset": torch.ones(1, 2, 2, 2),
     }
     empty_targets = make_targets(
-        seg=torch.zeros(1, 1, 2, 2), center=torch.zeros(1, 1, 2, 2), offset=torch.zeros(1, 2, 2, 2),
+        seg=torch.zeros(1, 1, 2, 2),
+        center=torch.zeros(1, 1, 2, 2),
+        offset=torch.zeros(1, 2, 2, 2),
         valid=torch.ones(1, 1, 2, 2, dtype=torch.bool),
     )
     weights = BEVLossWeights(focal=2.0, center=0.5, offset=1.0)
