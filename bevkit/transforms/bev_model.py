@@ -1,0 +1,138 @@
+"""The full BEV model: shared image backbone -> view transform -> BEV encoder -> task heads.
+
+It lives one layer above ``models`` because it composes a view transform with the models'
+parts. Its four children are exactly ``backbone``, ``view_transform``, ``bev_encoder`` and
+``heads``: the training stages find their parameter groups by these module-name prefixes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from torch import Tensor, nn
+
+from bevkit.data.batch import Batch
+from bevkit.geometry import BEVGrid
+from bevkit.models import BEVEncoder, BEVHeads, build_backbone
+
+from .base import TransformInputs, TransformOutput, ViewTransform
+from .registry import get_transform_class
+
+__all__ = ["BEVModel", "BEVModelOutput", "build_bev_model"]
+
+
+@dataclass
+class BEVModelOutput:
+    """What :class:`BEVModel` returns.
+
+    Attributes:
+        preds: ``{task: {"seg": [B, 1, X, Y], "center": [B, 1, X, Y], "offset": [B, 2, X, Y]}}``
+            (bev, logits).
+        transform: the view transform's output (its BEV features, aux tensors and own losses).
+    """
+
+    preds: dict[str, dict[str, Tensor]]
+    transform: TransformOutput
+
+
+class BEVModel(nn.Module):
+    """Images and cameras of a :class:`~bevkit.data.batch.Batch` to per-task BEV predictions.
+
+    Args:
+        backbone: ``[B*N, 3, H, W]`` in [0, 1] -> ``[B*N, C, H/stride, W/stride]``, with attributes
+            ``out_channels`` and ``stride``.
+        view_transform: a :class:`ViewTransform` built for ``backbone.out_channels``.
+        bev_encoder: ``[B, view_transform.out_channels, X, Y]`` -> ``[B, W, X, Y]``.
+        heads: ``[B, W, X, Y]`` -> ``{task: {"seg", "center", "offset"}}``.
+    """
+
+    def __init__(self, backbone: nn.Module, view_transform: ViewTransform, bev_encoder: nn.Module,
+                 heads: nn.Module) -> None:
+        super().__init__()
+        if not isinstance(view_transform, ViewTransform):
+            raise TypeError(f"BEVModel needs a ViewTransform, got {type(view_transform).__name__}")
+        for attr in ("out_channels", "stride"):
+            if not hasattr(backbone, attr):
+                raise TypeError(f"BEVModel's backbone must have an {attr!r} attribute "
+                                "(see bevkit.models.build_backbone)")
+        if view_transform.in_channels != backbone.out_channels:
+            raise ValueError(f"view transform {view_transform.name!r} was built for "
+                             f"{view_transform.in_channels} channels but the backbone gives "
+                             f"{backbone.out_channels}")
+        self.backbone = backbone
+        self.view_transform = view_transform
+        self.bev_encoder = bev_encoder
+        self.heads = heads
+
+    @property
+    def grid(self) -> BEVGrid:
+        return self.view_transform.grid
+
+    def forward(self, batch: Batch) -> BEVModelOutput:
+        images = batch.images  # [B, N, 3, H, W] in [0, 1]
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"Batch.images must be [B, N, 3, H, W], got {tuple(images.shape)}")
+        B, N, _, H, W = images.shape
+        if tuple(batch.cameras.image_hw) != (H, W):
+            raise ValueError(f"the cameras describe {batch.cameras.image_hw} images but Batch.images is "
+                             f"{H}x{W}; update the intrinsics with the resize/crop affine")
+        features = self.backbone(images.flatten(0, 1))  # [B*N, C, h, w]
+        stride = self.backbone.stride
+        h, w = features.shape[-2:]
+        if abs(h * stride - H) >= stride or abs(w * stride - W) >= stride:
+            raise ValueError(f"backbone features {h}x{w} do not match images {H}x{W} at stride {stride}")
+        features = features.unflatten(0, (B, N))
+        inputs = TransformInputs(
+            features=features,
+            cameras=batch.cameras.scaled(stride),
+            image_cameras=batch.cameras,
+            grid=self.view_transform.grid,
+            images=images if self.view_transform.needs_images else None,
+            depth=batch.depth,
+            depth_valid=batch.depth_valid,
+        )
+        out = self.view_transform(inputs)
+        expected = (B, self.view_transform.out_channels, *self.view_transform.grid.shape)
+        if tuple(out.bev.shape) != expected:
+            raise RuntimeError(f"view transform {self.view_transform.name!r} returned bev "
+                               f"{tuple(out.bev.shape)}, expected {expected} ([B, out_channels, X, Y])")
+        preds = self.heads(self.bev_encoder(out.bev))
+        return BEVModelOutput(preds=preds, transform=out)
+
+
+def build_bev_model(
+    transform_name: str,
+    transform_config: Any = None,
+    *,
+    backbone: str = "tiny",
+    backbone_weights: str | None = None,
+    feature_channels: int | None = None,
+    feature_stride: int | None = None,
+    bev_width: int = 64,
+    tasks: tuple[str, ...] | list[str] = ("vehicle",),
+    grid: BEVGrid | None = None,
+) -> BEVModel:
+    """Build a :class:`BEVModel` around the registered transform ``transform_name``.
+
+    Args:
+        transform_name: a registry name (``"lss"``, ``"simplebev"``, a plugin) or ``"module:Class"``.
+        transform_config: ``None`` (defaults), a dict of overrides or the transform's ``Config``.
+        backbone: a preset of :data:`bevkit.models.BACKBONE_PRESETS`.
+        backbone_weights: a local timm-format state dict for the trunk; nothing is downloaded.
+        feature_channels, feature_stride: of the backbone's fused map; ``None`` = the preset's.
+        bev_width: channels of the BEV encoder.
+        tasks: one head per task.
+        grid: the BEV grid (default: 200 x 200 cells of 0.5 m).
+    """
+    grid = BEVGrid() if grid is None else grid
+    cls = get_transform_class(transform_name)
+    config = cls.make_config(transform_config)
+    image_backbone = build_backbone(backbone, out_channels=feature_channels, stride=feature_stride,
+                                    pretrained_path=backbone_weights)
+    view_transform = cls(config, in_channels=image_backbone.out_channels, grid=grid)
+    if view_transform.out_channels < 1:
+        raise RuntimeError(f"transform {transform_name!r} did not set out_channels in __init__")
+    bev_encoder = BEVEncoder(view_transform.out_channels, width=bev_width)
+    heads = BEVHeads(bev_encoder.out_channels, list(tasks))
+    return BEVModel(image_backbone, view_transform, bev_encoder, heads)
