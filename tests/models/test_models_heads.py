@@ -1,0 +1,44 @@
+"""Per-task heads: outputs, the low seg prior, separate parameters per task."""
+
+import math
+
+import pytest
+import torch
+
+from bevkit.models import SEG_PRIOR, BEVHeads
+
+
+def test_outputs_per_task():
+    heads = BEVHeads(8, ["vehicle", "pedestrian", "lane"]).eval()
+    with torch.no_grad():
+        out = heads(torch.rand(2, 8, 20, 30))
+    assert list(out) == ["vehicle", "pedestrian", "lane"]
+    for task_out in out.values():
+        assert task_out["seg"].shape == (2, 1, 20, 30)
+        assert task_out["center"].shape == (2, 1, 20, 30)
+        assert task_out["offset"].shape == (2, 2, 20, 30)
+
+
+def test_seg_starts_at_the_prior():
+    heads = BEVHeads(8, ["vehicle"]).eval()
+    # Zero features: the eval-mode BN (running mean 0, var 1) and ReLU give 0, so seg = its bias.
+    with torch.no_grad():
+        out = heads(torch.zeros(1, 8, 5, 5))["vehicle"]
+    assert torch.allclose(torch.sigmoid(out["seg"]), torch.full((1, 1, 5, 5), 0.1), atol=1e-6)
+    assert SEG_PRIOR == 0.1
+    assert heads.heads["vehicle"].seg.bias.item() == pytest.approx(-math.log(9.0))  # -2.1972
+    assert torch.all(out["offset"] == 0)
+
+
+def test_tasks_have_separate_parameters():
+    heads = BEVHeads(4, ["vehicle", "lane"])
+    out = heads(torch.rand(1, 4, 6, 6))
+    out["vehicle"]["seg"].sum().backward()
+    assert heads.heads["vehicle"].seg.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in heads.heads["lane"].parameters())
+
+
+@pytest.mark.parametrize("tasks", [[], "vehicle", ["vehicle", "vehicle"], ["a.b"]])
+def test_bad_task_lists(tasks):
+    with pytest.raises(ValueError):
+        BEVHeads(4, tasks)
