@@ -61,18 +61,23 @@ class Stage:
     def __post_init__(self) -> None:
         self.trainable = tuple(self.trainable)
         if not self.trainable:
-            raise ValueError(f"Stage {self.name!r} trains nothing: "
-                             "give at least one module prefix in trainable")
+            raise ValueError(
+                f"Stage {self.name!r} trains nothing: give at least one module prefix in trainable"
+            )
         for prefix in (*self.trainable, *(k for k in self.lr if k != "default")):
             if prefix.split(".")[0] not in STANDARD_PREFIXES:
-                raise ValueError(f"Stage {self.name!r}: prefix {prefix!r} does not start with one of "
-                                 f"{', '.join(STANDARD_PREFIXES)}")
+                raise ValueError(
+                    f"Stage {self.name!r}: prefix {prefix!r} does not start with one of "
+                    f"{', '.join(STANDARD_PREFIXES)}"
+                )
         if self.objective not in OBJECTIVES:
-            raise ValueError(f"Stage {self.name!r}: objective must be one of {OBJECTIVES}, "
-                             f"got {self.objective!r}")
+            raise ValueError(
+                f"Stage {self.name!r}: objective must be one of {OBJECTIVES}, got {self.objective!r}"
+            )
         if self.epochs is not None and self.epochs < 1:
-            raise ValueError(f"Stage {self.name!r}: epochs must be >= 1 (or None for the trainer's), "
-                             f"got {self.epochs}")
+            raise ValueError(
+                f"Stage {self.name!r}: epochs must be >= 1 (or None for the trainer's), got {self.epochs}"
+            )
 
     def lr_for(self, parameter_name: str) -> float | None:
         """The learning rate of a parameter named ``parameter_name`` in BEVModel (longest prefix wins)."""
@@ -115,12 +120,15 @@ class TransformInputs:
 
     def __post_init__(self) -> None:
         if self.features.dim() != 5:
-            raise ValueError("TransformInputs.features must be [B, N, C, h, w], "
-                             f"got {tuple(self.features.shape)}")
+            raise ValueError(
+                f"TransformInputs.features must be [B, N, C, h, w], got {tuple(self.features.shape)}"
+            )
         B, N = self.features.shape[:2]
         if tuple(self.cameras.intrinsics.shape[:2]) != (B, N):
-            raise ValueError(f"TransformInputs: features have B, N = {B}, {N} but cameras have "
-                             f"{tuple(self.cameras.intrinsics.shape[:2])}")
+            raise ValueError(
+                f"TransformInputs: features have B, N = {B}, {N} but cameras have "
+                f"{tuple(self.cameras.intrinsics.shape[:2])}"
+            )
 
 
 @dataclass
@@ -190,12 +198,14 @@ class ViewTransform(nn.Module):
             except (TypeError, ValueError):
                 raise TransformConfigError(
                     f"{cls.__name__}: config must be None, a dict or a {cls.__name__}.Config, "
-                    f"got {type(config).__name__}") from None
+                    f"got {type(config).__name__}"
+                ) from None
         valid = [f.name for f in dataclasses.fields(cls.Config)]
         unknown = sorted(set(config) - set(valid))
         if unknown:
-            raise TransformConfigError(f"{cls.__name__}: unknown config key(s) {unknown}; "
-                                       f"valid keys: {valid}")
+            raise TransformConfigError(
+                f"{cls.__name__}: unknown config key(s) {unknown}; valid keys: {valid}"
+            )
         return cls.Config(**config)
 
     # ----------------------------------------------------------------- schedule
@@ -211,8 +221,10 @@ class ViewTransform(nn.Module):
         """Raise a clear error when the features or images do not fit this transform."""
         C = inputs.features.shape[2]
         if C != self.in_channels:
-            raise ValueError(f"{type(self).__name__} was built for {self.in_channels} feature channels "
-                             f"but got features {tuple(inputs.features.shape)}")
+            raise ValueError(
+                f"{type(self).__name__} was built for {self.in_channels} feature channels "
+                f"but got features {tuple(inputs.features.shape)}"
+            )
         if self.needs_images and inputs.images is None:
             raise ValueError(f"{type(self).__name__} needs the images: fill TransformInputs.images")
 
@@ -222,6 +234,7 @@ class ViewTransform(nn.Module):
         return {"name": cls.name, "description": cls.description, "paper_url": cls.paper_url}
 
     def extra_repr(self) -> str:
-        return (f"name={self.name!r}, description={self.description!r}, paper_url={self.paper_url!r}, "
-                f"in_channels={self.in_channels}, out_channels={self.out_channels}")
-
+        return (
+            f"name={self.name!r}, description={self.description!r}, paper_url={self.paper_url!r}, "
+            f"in_channels={self.in_channels}, out_channels={self.out_channels}"
+        )

@@ -47,19 +47,23 @@ class BEVModel(nn.Module):
         heads: ``[B, W, X, Y]`` -> ``{task: {"seg", "center", "offset"}}``.
     """
 
-    def __init__(self, backbone: nn.Module, view_transform: ViewTransform, bev_encoder: nn.Module,
-                 heads: nn.Module) -> None:
+    def __init__(
+        self, backbone: nn.Module, view_transform: ViewTransform, bev_encoder: nn.Module, heads: nn.Module
+    ) -> None:
         super().__init__()
         if not isinstance(view_transform, ViewTransform):
             raise TypeError(f"BEVModel needs a ViewTransform, got {type(view_transform).__name__}")
         for attr in ("out_channels", "stride"):
             if not hasattr(backbone, attr):
-                raise TypeError(f"BEVModel's backbone must have an {attr!r} attribute "
-                                "(see bevkit.models.build_backbone)")
+                raise TypeError(
+                    f"BEVModel's backbone must have an {attr!r} attribute (see bevkit.models.build_backbone)"
+                )
         if view_transform.in_channels != backbone.out_channels:
-            raise ValueError(f"view transform {view_transform.name!r} was built for "
-                             f"{view_transform.in_channels} channels but the backbone gives "
-                             f"{backbone.out_channels}")
+            raise ValueError(
+                f"view transform {view_transform.name!r} was built for "
+                f"{view_transform.in_channels} channels but the backbone gives "
+                f"{backbone.out_channels}"
+            )
         self.backbone = backbone
         self.view_transform = view_transform
         self.bev_encoder = bev_encoder
@@ -75,8 +79,10 @@ class BEVModel(nn.Module):
             raise ValueError(f"Batch.images must be [B, N, 3, H, W], got {tuple(images.shape)}")
         B, N, _, H, W = images.shape
         if tuple(batch.cameras.image_hw) != (H, W):
-            raise ValueError(f"the cameras describe {batch.cameras.image_hw} images but Batch.images is "
-                             f"{H}x{W}; update the intrinsics with the resize/crop affine")
+            raise ValueError(
+                f"the cameras describe {batch.cameras.image_hw} images but Batch.images is "
+                f"{H}x{W}; update the intrinsics with the resize/crop affine"
+            )
         features = self.backbone(images.flatten(0, 1))  # [B*N, C, h, w]
         stride = self.backbone.stride
         h, w = features.shape[-2:]
@@ -95,8 +101,10 @@ class BEVModel(nn.Module):
         out = self.view_transform(inputs)
         expected = (B, self.view_transform.out_channels, *self.view_transform.grid.shape)
         if tuple(out.bev.shape) != expected:
-            raise RuntimeError(f"view transform {self.view_transform.name!r} returned bev "
-                               f"{tuple(out.bev.shape)}, expected {expected} ([B, out_channels, X, Y])")
+            raise RuntimeError(
+                f"view transform {self.view_transform.name!r} returned bev "
+                f"{tuple(out.bev.shape)}, expected {expected} ([B, out_channels, X, Y])"
+            )
         preds = self.heads(self.bev_encoder(out.bev))
         return BEVModelOutput(preds=preds, transform=out)
 
@@ -128,8 +136,9 @@ def build_bev_model(
     grid = BEVGrid() if grid is None else grid
     cls = get_transform_class(transform_name)
     config = cls.make_config(transform_config)
-    image_backbone = build_backbone(backbone, out_channels=feature_channels, stride=feature_stride,
-                                    pretrained_path=backbone_weights)
+    image_backbone = build_backbone(
+        backbone, out_channels=feature_channels, stride=feature_stride, pretrained_path=backbone_weights
+    )
     view_transform = cls(config, in_channels=image_backbone.out_channels, grid=grid)
     if view_transform.out_channels < 1:
         raise RuntimeError(f"transform {transform_name!r} did not set out_channels in __init__")

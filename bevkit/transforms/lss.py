@@ -56,14 +56,19 @@ class LSSConfig:
     def __post_init__(self) -> None:
         lo, hi, step = self.depth_bounds
         if not (0 < lo < hi and step > 0):
-            raise ValueError(f"LSSConfig.depth_bounds must be (min, max, step) with 0 < min < max and "
-                             f"step > 0, got {tuple(self.depth_bounds)}")
+            raise ValueError(
+                f"LSSConfig.depth_bounds must be (min, max, step) with 0 < min < max and "
+                f"step > 0, got {tuple(self.depth_bounds)}"
+            )
         if self.context_channels < 1 or self.z_cells < 1:
-            raise ValueError(f"LSSConfig.context_channels and z_cells must be >= 1, got "
-                             f"{self.context_channels}, {self.z_cells}")
+            raise ValueError(
+                f"LSSConfig.context_channels and z_cells must be >= 1, got "
+                f"{self.context_channels}, {self.z_cells}"
+            )
         if not self.z_bounds[1] > self.z_bounds[0]:
-            raise ValueError("LSSConfig.z_bounds must be (min, max) with max > min, "
-                             f"got {tuple(self.z_bounds)}")
+            raise ValueError(
+                f"LSSConfig.z_bounds must be (min, max) with max > min, got {tuple(self.z_bounds)}"
+            )
 
 
 def depth_bins(depth_bounds: tuple[float, float, float], device=None, dtype=torch.float32) -> Tensor:
@@ -73,8 +78,14 @@ def depth_bins(depth_bounds: tuple[float, float, float], device=None, dtype=torc
     return lo + step * torch.arange(count, device=device, dtype=dtype)
 
 
-def frustum_cell_index(cameras: Cameras, depths: Tensor, feature_hw: tuple[int, int], grid: BEVGrid,
-                       z_bounds: tuple[float, float], z_cells: int) -> Tensor:
+def frustum_cell_index(
+    cameras: Cameras,
+    depths: Tensor,
+    feature_hw: tuple[int, int],
+    grid: BEVGrid,
+    z_bounds: tuple[float, float],
+    z_cells: int,
+) -> Tensor:
     """The flat pooling cell of every frustum point.
 
     Args:
@@ -112,8 +123,8 @@ class _LiftSplatPool(torch.autograd.Function):
         out = context.new_zeros(num_cells + 1, C)  # the extra row swallows out-of-grid points
         chunk = max(1, _CHUNK_ELEMENTS // max(1, P * C))
         for d0 in range(0, D, chunk):
-            lifted = weights[d0:d0 + chunk, :, None] * context  # [chunk, P, C]
-            out.index_add_(0, cell_index[d0:d0 + chunk].reshape(-1), lifted.reshape(-1, C))
+            lifted = weights[d0 : d0 + chunk, :, None] * context  # [chunk, P, C]
+            out.index_add_(0, cell_index[d0 : d0 + chunk].reshape(-1), lifted.reshape(-1, C))
         ctx.save_for_backward(weights, context, cell_index)
         return out[:num_cells]
 
@@ -128,11 +139,11 @@ class _LiftSplatPool(torch.autograd.Function):
         grad_c = torch.zeros_like(context) if need_c else None
         chunk = max(1, _CHUNK_ELEMENTS // max(1, P * C))
         for d0 in range(0, D, chunk):
-            g = grad_cells.index_select(0, cell_index[d0:d0 + chunk].reshape(-1)).view(-1, P, C)
+            g = grad_cells.index_select(0, cell_index[d0 : d0 + chunk].reshape(-1)).view(-1, P, C)
             if need_w:
-                grad_w[d0:d0 + chunk] = (g * context).sum(-1)
+                grad_w[d0 : d0 + chunk] = (g * context).sum(-1)
             if need_c:
-                grad_c += (weights[d0:d0 + chunk, :, None] * g).sum(0)
+                grad_c += (weights[d0 : d0 + chunk, :, None] * g).sum(0)
         return grad_w, grad_c, None, None
 
 
@@ -151,16 +162,29 @@ def lift_splat_pool(depth_probs: Tensor, context: Tensor, cell_index: Tensor, nu
         depth_probs[d, p] * context[p]``. Differentiable in ``depth_probs`` and ``context``.
     """
     if depth_probs.shape != cell_index.shape or depth_probs.shape[1] != context.shape[0]:
-        raise ValueError(f"lift_splat_pool: depth_probs {tuple(depth_probs.shape)}, context "
-                         f"{tuple(context.shape)} and cell_index {tuple(cell_index.shape)} must be "
-                         "[D, P], [P, C], [D, P]")
+        raise ValueError(
+            f"lift_splat_pool: depth_probs {tuple(depth_probs.shape)}, context "
+            f"{tuple(context.shape)} and cell_index {tuple(cell_index.shape)} must be "
+            "[D, P], [P, C], [D, P]"
+        )
     dtype = torch.promote_types(depth_probs.dtype, torch.float32)  # sums of many terms need >= fp32
-    return _LiftSplatPool.apply(depth_probs.to(dtype).contiguous(), context.to(dtype).contiguous(),
-                                cell_index.contiguous(), int(num_cells))
+    return _LiftSplatPool.apply(
+        depth_probs.to(dtype).contiguous(),
+        context.to(dtype).contiguous(),
+        cell_index.contiguous(),
+        int(num_cells),
+    )
 
 
-def voxel_pool(depth: Tensor, context: Tensor, cameras: Cameras, depths: Tensor, grid: BEVGrid,
-               z_bounds: tuple[float, float] = (-10.0, 10.0), z_cells: int = 1) -> Tensor:
+def voxel_pool(
+    depth: Tensor,
+    context: Tensor,
+    cameras: Cameras,
+    depths: Tensor,
+    grid: BEVGrid,
+    z_bounds: tuple[float, float] = (-10.0, 10.0),
+    z_cells: int = 1,
+) -> Tensor:
     """Splat depth-weighted features into the BEV grid: the whole LSS pooling step.
 
     Args:
@@ -178,14 +202,21 @@ def voxel_pool(depth: Tensor, context: Tensor, cameras: Cameras, depths: Tensor,
     B, N, D, h, w = depth.shape
     C = context.shape[2]
     if context.shape[:2] != (B, N) or context.shape[-2:] != (h, w) or depths.numel() != D:
-        raise ValueError(f"voxel_pool: depth {tuple(depth.shape)}, context {tuple(context.shape)} and "
-                         f"{depths.numel()} depth bins disagree; "
-                         "expected [B, N, D, h, w], [B, N, C, h, w], [D]")
+        raise ValueError(
+            f"voxel_pool: depth {tuple(depth.shape)}, context {tuple(context.shape)} and "
+            f"{depths.numel()} depth bins disagree; "
+            "expected [B, N, D, h, w], [B, N, C, h, w], [D]"
+        )
     X, Y = grid.shape
     with torch.no_grad():  # the geometry depends on the cameras only
-        cells = frustum_cell_index(cameras.to(device=depth.device, dtype=torch.float32),
-                                   depths.to(device=depth.device, dtype=torch.float32), (h, w), grid,
-                                   z_bounds, z_cells)  # [B, N, D, h, w]
+        cells = frustum_cell_index(
+            cameras.to(device=depth.device, dtype=torch.float32),
+            depths.to(device=depth.device, dtype=torch.float32),
+            (h, w),
+            grid,
+            z_bounds,
+            z_cells,
+        )  # [B, N, D, h, w]
     P = B * N * h * w
     weights = depth.reshape(B * N, D, h * w).transpose(0, 1).reshape(D, P)
     context_flat = context.reshape(B * N, C, h * w).transpose(1, 2).reshape(P, C)

@@ -51,7 +51,7 @@ BUILTIN_TRANSFORMS: dict[str, str] = {
 BUILTIN_DESCRIPTIONS: dict[str, str] = {
     "lss": "Lift-Splat-Shoot: per-pixel depth distribution times context, sum-pooled into BEV pillars",
     "simplebev": "Simple-BEV: voxel centres projected into every camera, bilinear sampling, "
-                 "masked mean, Z into channels",
+    "masked mean, Z into channels",
     "splat2bev": "Splat2BEV: 3D Gaussians from the images, rasterised top-down into BEV features",
 }
 ENTRY_POINT_GROUP = "bevkit.transforms"
@@ -121,28 +121,42 @@ def _entry_point_infos() -> list[TransformInfo]:
     try:
         eps = importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
     except Exception as err:  # a corrupt dist-info must not take the built-ins down
-        warnings.warn(f"could not read the {ENTRY_POINT_GROUP!r} entry points: {err}", PluginWarning,
-                      stacklevel=3)
+        warnings.warn(
+            f"could not read the {ENTRY_POINT_GROUP!r} entry points: {err}", PluginWarning, stacklevel=3
+        )
         return []
     for ep in sorted(eps, key=lambda e: (e.name, _distribution_name(e))):
         dist = _distribution_name(ep)
         where = f"entry point {ep.name!r} of distribution {dist!r}"
         if ep.name in BUILTIN_TRANSFORMS:
-            warnings.warn(f"{where} is ignored: {ep.name!r} is a built-in transform; rename the entry point",
-                          PluginWarning, stacklevel=3)
+            warnings.warn(
+                f"{where} is ignored: {ep.name!r} is a built-in transform; rename the entry point",
+                PluginWarning,
+                stacklevel=3,
+            )
             continue
         if ep.name in infos:
-            warnings.warn(f"{where} is ignored: {ep.name!r} is already provided by "
-                          f"{infos[ep.name].origin}; uninstall one of them", PluginWarning, stacklevel=3)
+            warnings.warn(
+                f"{where} is ignored: {ep.name!r} is already provided by "
+                f"{infos[ep.name].origin}; uninstall one of them",
+                PluginWarning,
+                stacklevel=3,
+            )
             continue
         module, _, attr = ep.value.partition(":")
         if not module or not attr or " " in ep.value.strip():
-            warnings.warn(f"{where} has value {ep.value!r}, expected 'module:Class'; it cannot be loaded",
-                          PluginWarning, stacklevel=3)
+            warnings.warn(
+                f"{where} has value {ep.value!r}, expected 'module:Class'; it cannot be loaded",
+                PluginWarning,
+                stacklevel=3,
+            )
         elif not _module_findable(module.strip()):
-            warnings.warn(f"{where} points to module {module!r}, which is not installed; "
-                          f"reinstall {dist!r} (selecting {ep.name!r} will fail)", PluginWarning,
-                          stacklevel=3)
+            warnings.warn(
+                f"{where} points to module {module!r}, which is not installed; "
+                f"reinstall {dist!r} (selecting {ep.name!r} will fail)",
+                PluginWarning,
+                stacklevel=3,
+            )
         infos[ep.name] = TransformInfo(ep.name, f"plugin:{dist}", ep.value.strip(), _distribution_summary(ep))
     return list(infos.values())
 
@@ -189,8 +203,10 @@ def _module_findable(module: str) -> bool:
 
 def available_transforms() -> list[TransformInfo]:
     """Every registered transform, built-ins first, without importing any of them."""
-    builtins = [TransformInfo(name, "builtin", target, BUILTIN_DESCRIPTIONS.get(name, ""))
-                for name, target in BUILTIN_TRANSFORMS.items()]
+    builtins = [
+        TransformInfo(name, "builtin", target, BUILTIN_DESCRIPTIONS.get(name, ""))
+        for name, target in BUILTIN_TRANSFORMS.items()
+    ]
     return builtins + _entry_point_infos()
 
 
@@ -210,27 +226,35 @@ def _find(name: str) -> TransformInfo:
     names = [info.name for info in infos]
     close = difflib.get_close_matches(name, names, n=1, cutoff=0.5)
     hint = f"did you mean {close[0]!r}? " if close else ""
-    disabled = (f" (plugins are off because {DISABLE_AUTOLOAD_ENV} is set)" if plugins_disabled() else "")
+    disabled = f" (plugins are off because {DISABLE_AUTOLOAD_ENV} is set)" if plugins_disabled() else ""
     raise UnknownTransformError(f"unknown transform {name!r}: {hint}available: {', '.join(names)}{disabled}")
 
 
 def _load_target(target: str, origin: str) -> type:
     module_name, _, attr = target.partition(":")
-    who = (f"distribution {origin.split(':', 1)[1]!r}" if origin.startswith("plugin:")
-           else "bevkit (built-in)" if origin == "builtin" else origin)
+    who = (
+        f"distribution {origin.split(':', 1)[1]!r}"
+        if origin.startswith("plugin:")
+        else "bevkit (built-in)"
+        if origin == "builtin"
+        else origin
+    )
     if not module_name or not attr:
         raise PluginLoadError(f"transform target {target!r} of {who} is not of the form 'module:Class'")
     try:
         obj = importlib.import_module(module_name.strip())
     except Exception as err:
-        raise PluginLoadError(f"could not import {module_name!r} for transform target {target!r} of {who}: "
-                              f"{type(err).__name__}: {err}") from err
+        raise PluginLoadError(
+            f"could not import {module_name!r} for transform target {target!r} of {who}: "
+            f"{type(err).__name__}: {err}"
+        ) from err
     for part in attr.strip().split("."):
         try:
             obj = getattr(obj, part)
         except AttributeError:
-            raise PluginLoadError(f"module {module_name!r} of {who} has no attribute {attr!r} "
-                                  f"(transform target {target!r})") from None
+            raise PluginLoadError(
+                f"module {module_name!r} of {who} has no attribute {attr!r} (transform target {target!r})"
+            ) from None
     return obj
 
 
@@ -245,8 +269,10 @@ def get_transform_class(name: str) -> type[ViewTransform]:
         NotATransformError: the target is not a ``ViewTransform`` subclass.
     """
     if not isinstance(name, str) or not name.strip():
-        raise UnknownTransformError(f"transform name must be a non-empty string, got {name!r}; "
-                                    f"available: {', '.join(transform_names())}")
+        raise UnknownTransformError(
+            f"transform name must be a non-empty string, got {name!r}; "
+            f"available: {', '.join(transform_names())}"
+        )
     name = name.strip()
     if ":" in name:
         info = TransformInfo(name, "direct", name, "")
@@ -254,8 +280,10 @@ def get_transform_class(name: str) -> type[ViewTransform]:
         info = _find(name)
     cls = _load_target(info.target, info.origin)
     if not (isinstance(cls, type) and issubclass(cls, ViewTransform)):
-        raise NotATransformError(f"transform {info.name!r} ({info.target}, {info.origin}) is {cls!r}, "
-                                 "not a subclass of bevkit.transforms.ViewTransform")
+        raise NotATransformError(
+            f"transform {info.name!r} ({info.target}, {info.origin}) is {cls!r}, "
+            "not a subclass of bevkit.transforms.ViewTransform"
+        )
     if cls.Config is None:
         raise NotATransformError(f"transform {info.name!r} ({info.target}) has no Config dataclass")
     return cls

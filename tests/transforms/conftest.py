@@ -20,8 +20,14 @@ NUSCENES_LIKE_CAMERAS = (
 )
 
 
-def make_rig(batch: int = 1, image_hw: tuple[int, int] = (224, 480), num_cameras: int = 6,
-             height: float = 1.5, jitter: float = 0.0, seed: int = 0) -> Cameras:
+def make_rig(
+    batch: int = 1,
+    image_hw: tuple[int, int] = (224, 480),
+    num_cameras: int = 6,
+    height: float = 1.5,
+    jitter: float = 0.0,
+    seed: int = 0,
+) -> Cameras:
     """A level camera ring at ``height`` m looking outwards, OpenCV camera axes.
 
     Camera ``x`` (right) is ego ``(sin yaw, -cos yaw, 0)``, camera ``y`` (down) is ego ``-z`` and

@@ -47,7 +47,9 @@ def brute_force_pool(depth, context, cameras: Cameras, depths, grid: BEVGrid, z_
                         col = math.floor((grid.y_bounds[1] - y) / grid.resolution)
                         zc = math.floor((z - z_bounds[0]) / (z_bounds[1] - z_bounds[0]) * z_cells)
                         if 0 <= row < X and 0 <= col < Y and 0 <= zc < z_cells:
-                            out[b, zc * C:(zc + 1) * C, row, col] += depth[b, n, d_index, i, j] * context[b, n, :, i, j]
+                            out[b, zc * C : (zc + 1) * C, row, col] += (
+                                depth[b, n, d_index, i, j] * context[b, n, :, i, j]
+                            )
                             counts[b, zc, row, col] += 1
     return out, counts
 
@@ -69,7 +71,9 @@ def test_frustum_cell_of_a_hand_worked_point():
     # A camera looking along ego +x from (0, 0.3, 0.2); the pixel (0, 0) centre is on the optical axis.
     K = torch.tensor([[[[10.0, 0, 0.5], [0, 10.0, 0.5], [0, 0, 1]]]])
     T = torch.eye(4)
-    T[:3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # cam x right = ego -y, cam y down = ego -z
+    T[:3, :3] = torch.tensor(
+        [[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    )  # cam x right = ego -y, cam y down = ego -z
     T[:3, 3] = torch.tensor([0.0, 0.3, 0.2])
     cams = Cameras(K, T.view(1, 1, 4, 4), image_hw=(1, 1))
     grid = BEVGrid()  # 200 x 200, 0.5 m
@@ -100,15 +104,23 @@ def test_voxel_pool_equals_brute_force_loop(rig_factory):
 def test_lss_transform_forward_equals_brute_force(rig_factory):
     torch.manual_seed(1)
     cams = small_rig(rig_factory)
-    config = {"depth_bounds": (2.0, 14.0, 1.0), "context_channels": 4, "z_bounds": Z_BOUNDS, "z_cells": Z_CELLS}
+    config = {
+        "depth_bounds": (2.0, 14.0, 1.0),
+        "context_channels": 4,
+        "z_bounds": Z_BOUNDS,
+        "z_cells": Z_CELLS,
+    }
     model = LSSTransform(config, in_channels=6, grid=SMALL_GRID)
     features = torch.randn(2, 3, 6, 3, 5)
     out = model(TransformInputs(features=features, cameras=cams, image_cameras=cams, grid=SMALL_GRID))
     # the depth distribution and context computed independently from the 1 x 1 conv's weights
-    logits = F.conv2d(features.flatten(0, 1), model.depth_net.weight, model.depth_net.bias).view(2, 3, 16, 3, 5)
+    logits = F.conv2d(features.flatten(0, 1), model.depth_net.weight, model.depth_net.bias).view(
+        2, 3, 16, 3, 5
+    )
     depth = logits[:, :, :12].softmax(dim=2)
-    expected, _ = brute_force_pool(depth, logits[:, :, 12:], cams, torch.arange(2.0, 14.0), SMALL_GRID,
-                                   Z_BOUNDS, Z_CELLS)
+    expected, _ = brute_force_pool(
+        depth, logits[:, :, 12:], cams, torch.arange(2.0, 14.0), SMALL_GRID, Z_BOUNDS, Z_CELLS
+    )
     assert model.out_channels == 8 and out.bev.shape == (2, 8, 16, 16)
     np.testing.assert_allclose(out.bev.detach().double().numpy(), expected, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out.aux["depth"], depth.detach())
@@ -140,8 +152,11 @@ def test_lss_rejects_bad_inputs(rig_factory):
     cams = small_rig(rig_factory)
     model = LSSTransform(None, in_channels=6, grid=SMALL_GRID)
     with pytest.raises(ValueError, match="built for 6 feature channels"):
-        model(TransformInputs(features=torch.randn(2, 3, 5, 3, 5), cameras=cams, image_cameras=cams,
-                              grid=SMALL_GRID))
+        model(
+            TransformInputs(
+                features=torch.randn(2, 3, 5, 3, 5), cameras=cams, image_cameras=cams, grid=SMALL_GRID
+            )
+        )
     with pytest.raises(ValueError, match="depth_bounds"):
         LSSTransform({"depth_bounds": (10.0, 4.0, 1.0)}, in_channels=6, grid=SMALL_GRID)
     with pytest.raises(ValueError, match="unknown config key"):
