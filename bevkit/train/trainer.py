@@ -112,9 +112,9 @@ def compute_loss(model_out, batch: Batch, objective: str) -> tuple[torch.Tensor,
             raise RuntimeError(f"stage objective {objective!r} needs the transform's own losses, "
                                "but it returned none")
         t = sum(own.values())
-        parts.update({k: float(v) for k, v in own.items()})
+        parts.update({k: float(v.detach()) for k, v in own.items()})
         total = t if total is None else total + t
-    parts["loss"] = float(total)
+    parts["loss"] = float(total.detach())
     return total, parts
 
 
