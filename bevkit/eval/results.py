@@ -1,0 +1,334 @@
+"""Result JSON files: the schema, atomic writes, loading with schema checks, and the file-name key.
+
+A result is one evaluated checkpoint, written by :func:`bevkit.eval.evaluate.evaluate_checkpoint`
+and read by tables and ``compare``. It is a plain JSON object (schema ``bevkit.result/1``)::
+
+    {
+      "schema": "bevkit.result/1",
+      "transform": "lss",
+      "tasks": ["vehicle", "pedestrian", "lane"],
+      "iou": {task: {"min_vis=1": {"iou@0.4", "iou@0.5", "iou_best", "best_threshold"},
+                     "min_vis=2": {...}}},          # fractions in [0, 1]; null for an empty class
+      "counts": {task: {"min_vis=1": {"iou@0.5": {"tp", "fp", "fn"}, ...}}},
+      "input_size": [224, 480],
+      "params": 1234567, "params_by_part": {"backbone": ..., "view_transform": ..., ...},
+      "latency_ms": 12.3, "latency": {"batch_size": 1, "cameras": 6, "warmup": 3, "runs": 10, ...},
+      "peak_memory_mb": 456.7, "memory": {"method": "...", "what": "..."},
+      "device": "cpu (Intel(R) Xeon(R) ...)",
+      "protocol": {"settings": {...Protocol.as_dict()}, "key": "..."},
+      "config": {"settings": {...config_to_dict()}, "fingerprint": "...", "run_key": "..."},
+      "checkpoint": {"path", "stage", "step", "tag", "training_protocol"},
+      "code_version": "v0.1.0-3-gabc1234-dirty" or "0.1.0",
+      "dataset": {...dataset.identity()},
+      "machine": {"platform", "python", "cpu_count", "torch", "threads", "gpu"},
+      "created": "2025-01-01T12:00:00+00:00"
+    }
+
+The file name is ``<transform>-<H>x<W>-<protocol key>-<config fingerprint>-<run key>.json``, so
+"a result with the same protocol and config" is a file lookup (:func:`result_path`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import re
+import subprocess
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+__all__ = [
+    "RESULT_SCHEMA",
+    "RESULT_FIELDS",
+    "ResultError",
+    "visibility_key",
+    "run_key",
+    "checkpoint_tag",
+    "result_filename",
+    "result_path",
+    "validate_result",
+    "write_result",
+    "write_json_atomic",
+    "load_result",
+    "load_results",
+    "code_version",
+    "machine_info",
+    "utc_now",
+]
+
+RESULT_SCHEMA = "bevkit.result/1"
+#: Fields every result carries (more may be present).
+RESULT_FIELDS = (
+    "schema",
+    "transform",
+    "tasks",
+    "iou",
+    "input_size",
+    "params",
+    "latency_ms",
+    "peak_memory_mb",
+    "device",
+    "protocol",
+    "config",
+    "code_version",
+    "dataset",
+    "machine",
+    "created",
+)
+#: The IoU entries of one (task, visibility) cell.
+IOU_FIELDS = ("iou@0.5", "iou@0.4", "iou_best", "best_threshold")
+
+# Config fields that change how a run is executed or logged but not what it measures.
+_NOT_IN_RUN_KEY = (
+    ("train", "out_dir"),
+    ("train", "resume"),
+    ("train", "progress"),
+    ("train", "tensorboard"),
+    ("train", "log_every"),
+    ("train", "device"),
+    ("data", "num_workers"),
+    ("data", "cache_dir"),
+)
+
+
+class ResultError(ValueError):
+    """A result file that is missing, unreadable or of an unknown schema; the message says what to do."""
+
+
+def visibility_key(min_visibility: int) -> str:
+    """The key of one visibility setting in ``result["iou"][task]``: ``1 -> "min_vis=1"``."""
+    return f"min_vis={int(min_visibility)}"
+
+
+def _short_hash(obj) -> str:
+    blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:10]
+
+
+def checkpoint_tag(stage: str, *, finished_stage: bool, is_last_stage: bool, step: int) -> str:
+    """What a checkpoint is within its run: ``"final"``, a finished stage's name, or ``"<stage>@<step>"``."""
+    if finished_stage and is_last_stage:
+        return "final"
+    if finished_stage:
+        return stage
+    return f"{stage}@{int(step)}"
+
+
+def run_key(config: dict, tag: str = "final") -> str:
+    """Short hash of everything that makes two results "the same run": the whole config (less
+    output paths, worker counts and logging switches) and which checkpoint of the run (``tag``)."""
+    d = json.loads(json.dumps(config, default=str))
+    for section, name in _NOT_IN_RUN_KEY:
+        d.get(section, {}).pop(name, None)
+    return _short_hash({"config": d, "checkpoint": tag})
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.]+", "_", str(name)) or "_"
+
+
+def result_filename(transform: str, input_size, protocol_key: str, fingerprint: str, key: str) -> str:
+    """``<transform>-<H>x<W>-<protocol key>-<config fingerprint>-<run key>.json``."""
+    h, w = (int(v) for v in input_size)
+    return f"{_safe(transform)}-{h}x{w}-{protocol_key}-{fingerprint}-{key}.json"
+
+
+def result_path(results_dir: str | Path, config: dict, tag: str = "final") -> Path:
+    """Where the result of ``config`` (a ``config_to_dict`` dict) at checkpoint ``tag`` lives.
+
+    The protocol key and config fingerprint come from ``bevkit.data.protocol.Protocol`` and
+    ``bevkit.config.config_fingerprint``, the same functions the evaluation records.
+    """
+    from bevkit.config import config_fingerprint
+    from bevkit.data.protocol import Protocol
+
+    protocol = Protocol.from_dict(config["data"]["protocol"])
+    return Path(results_dir) / result_filename(
+        config["transform_name"],
+        protocol.input_size,
+        protocol.key(),
+        config_fingerprint(config),
+        run_key(config, tag),
+    )
+
+
+# ----------------------------------------------------------------------------- checks
+def _fail(source, msg: str):
+    raise ResultError(f"result {source}: {msg}")
+
+
+def validate_result(result, source: str | Path = "<dict>") -> dict:
+    """Check a result dict against the schema; returns it. Raises :class:`ResultError` (one line)."""
+    if not isinstance(result, dict):
+        _fail(source, f"is a JSON {type(result).__name__}, not an object; it is not a bevkit result")
+    schema = result.get("schema")
+    if schema is None:
+        _fail(source, "has no 'schema' field; it is not a bevkit result (write one with bevkit eval)")
+    if schema != RESULT_SCHEMA:
+        if isinstance(schema, str) and schema.startswith("bevkit.result/"):
+            _fail(
+                source,
+                f"has schema version {schema!r}, this bevkit reads {RESULT_SCHEMA!r}; re-run "
+                "bevkit eval on its checkpoint to rewrite it, or use the bevkit that wrote it",
+            )
+        _fail(
+            source, f"has unknown schema {schema!r} (expected {RESULT_SCHEMA!r}); it is not a bevkit result"
+        )
+    missing = [f for f in RESULT_FIELDS if f not in result]
+    if missing:
+        _fail(
+            source, f"lacks field(s) {missing} required by {RESULT_SCHEMA}; re-run bevkit eval to rewrite it"
+        )
+    tasks = result["tasks"]
+    if not isinstance(tasks, list) or not tasks or not all(isinstance(t, str) for t in tasks):
+        _fail(source, f"'tasks' must be a non-empty list of task names, got {tasks!r}")
+    iou = result["iou"]
+    if not isinstance(iou, dict) or sorted(iou) != sorted(tasks):
+        got = sorted(iou) if isinstance(iou, dict) else type(iou).__name__
+        _fail(source, f"'iou' must hold exactly the tasks {tasks}, got {got}")
+    for task, by_vis in iou.items():
+        if not isinstance(by_vis, dict) or not by_vis:
+            _fail(source, f"iou[{task!r}] must map 'min_vis=N' to IoU entries")
+        for vis, entry in by_vis.items():
+            if not re.fullmatch(r"min_vis=[1-4]", vis):
+                _fail(source, f"iou[{task!r}] has key {vis!r}; keys are 'min_vis=1' .. 'min_vis=4'")
+            lacking = [k for k in IOU_FIELDS if k not in entry]
+            if lacking:
+                _fail(source, f"iou[{task!r}][{vis!r}] lacks {lacking}")
+            for k in IOU_FIELDS:
+                v = entry[k]
+                if v is not None and not isinstance(v, (int, float)):
+                    _fail(source, f"iou[{task!r}][{vis!r}][{k!r}] must be a number or null, got {v!r}")
+                if k != "best_threshold" and v is not None and not 0.0 <= v <= 1.0:
+                    _fail(source, f"iou[{task!r}][{vis!r}][{k!r}] = {v} is not a fraction in [0, 1]")
+    size = result["input_size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) for v in size)):
+        _fail(source, f"'input_size' must be [H, W] integers, got {size!r}")
+    for section, keys in (("protocol", ("settings", "key")), ("config", ("settings", "fingerprint"))):
+        block = result[section]
+        if not isinstance(block, dict) or any(k not in block for k in keys):
+            _fail(source, f"{section!r} must be an object with {list(keys)}")
+    if not isinstance(result["params"], int) or result["params"] < 0:
+        _fail(source, f"'params' must be a non-negative integer, got {result['params']!r}")
+    for k in ("latency_ms", "peak_memory_mb"):
+        v = result[k]
+        if v is not None and (not isinstance(v, (int, float)) or v < 0):
+            _fail(source, f"{k!r} must be a non-negative number or null, got {v!r}")
+    return result
+
+
+# ----------------------------------------------------------------------------- io
+def _json_safe(obj):
+    # NaN (an empty class) is not JSON; write null so every JSON reader accepts the file.
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def write_json_atomic(path: str | Path, obj) -> Path:
+    """Write ``obj`` as JSON to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(_json_safe(obj), f, indent=2, sort_keys=False, allow_nan=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_result(result: dict, path: str | Path) -> Path:
+    """Validate ``result`` and write it atomically to ``path`` (a ``.json`` file)."""
+    result = _json_safe(result)
+    validate_result(result, path)
+    return write_json_atomic(path, result)
+
+
+def load_result(path: str | Path) -> dict:
+    """Read and validate one result file. Raises :class:`ResultError` with a one-line message."""
+    path = Path(path)
+    if not path.is_file():
+        raise ResultError(f"result {path} does not exist; write it with bevkit eval checkpoint=PATH")
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ResultError(
+            f"result {path} is not readable JSON ({type(e).__name__}: {e}); delete it and re-run bevkit eval"
+        ) from None
+    result = validate_result(result, path)
+    result.setdefault("path", str(path))
+    return result
+
+
+def load_results(results_dir: str | Path) -> list[dict]:
+    """Every ``*.json`` result in ``results_dir`` (not recursive), sorted by file name."""
+    results_dir = Path(results_dir)
+    if not results_dir.is_dir():
+        raise ResultError(
+            f"results folder {results_dir} does not exist; run bevkit eval or bevkit compare first"
+        )
+    return [load_result(p) for p in sorted(results_dir.glob("*.json"))]
+
+
+# ----------------------------------------------------------------------------- provenance
+def code_version() -> str:
+    """``git describe --always --dirty`` of the bevkit source tree, or ``bevkit.__version__``."""
+    import bevkit
+
+    source = Path(bevkit.__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], cwd=source, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return bevkit.__version__
+    described = out.stdout.strip()
+    return f"{bevkit.__version__}+{described}" if out.returncode == 0 and described else bevkit.__version__
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info(device=None) -> dict:
+    """The machine a result was measured on: OS, Python, CPU, core count, torch, threads, GPU."""
+    import torch
+
+    gpu = None
+    if device is not None and str(device).startswith("cuda") and torch.cuda.is_available():
+        gpu = torch.cuda.get_device_name(torch.device(device))
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu": _cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "gpu": gpu,
+        "cuda": torch.version.cuda if gpu else None,
+    }
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
