@@ -1,0 +1,65 @@
+"""The ViewTransform interface: stages, configs, metadata."""
+
+from __future__ import annotations
+
+import pytest
+
+from bevkit.geometry import BEVGrid
+from bevkit.transforms import Stage, TransformConfigError, get_transform_class
+from bevkit.transforms.lss import LSSConfig, LSSTransform
+
+
+def test_stage_longest_prefix_wins_and_default_covers_the_rest():
+    stage = Stage(
+        "joint",
+        trainable=("backbone", "view_transform"),
+        lr={"default": 1e-3, "view_transform": 1e-4, "view_transform.head": 5e-4},
+        epochs=2,
+    )
+    assert stage.lr_for("view_transform.head.conv.weight") == 5e-4
+    assert stage.lr_for("view_transform.headless.weight") == 1e-4  # a prefix matches whole names only
+    assert stage.lr_for("view_transform.depth_net.bias") == 1e-4
+    assert stage.lr_for("backbone.trunk.stem.weight") == 1e-3
+    assert stage.is_trainable("backbone.trunk.stem.weight")
+    assert not stage.is_trainable("bev_encoder.stem.0.weight")
+    assert not stage.is_trainable("backbones.x")
+
+
+def test_stage_rejects_bad_values():
+    with pytest.raises(ValueError, match="objective"):
+        Stage("train", trainable=("heads",), objective="depth")
+    with pytest.raises(ValueError, match="does not start with"):
+        Stage("train", trainable=("decoder",))
+    with pytest.raises(ValueError, match="trains nothing"):
+        Stage("train", trainable=())
+    with pytest.raises(ValueError, match="epochs"):
+        Stage("train", trainable=("heads",), epochs=0)
+
+
+def test_default_schedule_is_one_stage_with_trainer_defaults():
+    for name in ("lss", "simplebev"):
+        model = get_transform_class(name)(None, in_channels=8, grid=BEVGrid())
+        (stage,) = model.stages()
+        assert stage.name == "train" and stage.objective == "bev"
+        assert stage.trainable == ("backbone", "view_transform", "bev_encoder", "heads")
+        assert stage.lr == {"default": None} and stage.epochs is None
+
+
+def test_config_from_dict_instance_or_none_and_unknown_keys_name_the_valid_ones():
+    assert LSSTransform.make_config(None) == LSSConfig()
+    assert LSSTransform.make_config({"context_channels": 32}).context_channels == 32
+    cfg = LSSConfig(z_cells=2)
+    assert LSSTransform.make_config(cfg) is cfg
+    with pytest.raises(
+        TransformConfigError, match=r"unknown config key\(s\) \['depth_bin'\]; valid keys: .*depth_bounds"
+    ):
+        LSSTransform.make_config({"depth_bin": 3})
+    with pytest.raises(TransformConfigError, match="must be None, a dict"):
+        LSSTransform.make_config(3)
+
+
+def test_repr_shows_the_metadata():
+    model = LSSTransform(None, in_channels=8, grid=BEVGrid())
+    text = repr(model)
+    assert "name='lss'" in text and "arxiv.org/abs/2008.05711" in text and "Lift-Splat-Shoot" in text
+    assert LSSTransform.metadata()["paper_url"] == "https://arxiv.org/abs/2008.05711"
