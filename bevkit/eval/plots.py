@@ -1,0 +1,330 @@
+"""Pictures saved next to the tables: predictions side by side, IoU bars, IoU against latency.
+
+Every BEV panel follows ``docs/conventions.md`` with no flip: row 0 (front) at the top and
+column 0 (the car's left) on the left; axes are ego metres (``x`` up, ``y`` to the left).
+
+Predictions reach the pictures through a *preview* file written next to each result
+(:func:`save_preview`): a few validation samples' camera thumbnails, targets and predicted
+probabilities, so the pictures need no model and no dataset.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch, Rectangle
+
+from bevkit.data.protocol import CAMERAS, MAP_TASKS
+from bevkit.data.visualize import CAMERA_LAYOUT, TASK_COLORS, bev_overlay
+from bevkit.geometry import BEVGrid
+
+from .results import visibility_key
+
+__all__ = [
+    "PREVIEW_FORMAT",
+    "save_preview",
+    "load_preview",
+    "plot_predictions",
+    "plot_iou_bars",
+    "plot_iou_vs_latency",
+    "headline_visibility",
+]
+
+PREVIEW_FORMAT = 1
+# The visibility setting each task is ranked by in the pictures (the paper's pedestrian and lane tables).
+_HEADLINE_VIS = {"vehicle": 1, "pedestrian": 2}
+
+
+def headline_visibility(task: str) -> int:
+    """The ``min_visibility`` a task's headline number uses: 2 for pedestrian and other objects, 1 otherwise."""
+    if task in _HEADLINE_VIS:
+        return _HEADLINE_VIS[task]
+    return 1 if task in MAP_TASKS else 2
+
+
+def _save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".png")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format=(path.suffix.lstrip(".") or "png"), dpi=dpi)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------------- previews
+def save_preview(
+    path: str | Path,
+    *,
+    sample_tokens: list[str],
+    images: np.ndarray,
+    targets: dict,
+    probs: dict,
+    camera_names=CAMERAS,
+    grid: BEVGrid | None = None,
+) -> Path:
+    """Write a preview file (``.npz``) atomically.
+
+    Args:
+        sample_tokens: ``[K]`` the samples shown.
+        images: ``[K, N, h, w, 3]`` uint8 RGB camera thumbnails (cam).
+        targets: ``{task: {"seg": [K, X, Y] bool, "valid": [K, X, Y] bool}}`` (bev).
+        probs: ``{task: [K, X, Y] float}`` predicted probabilities in [0, 1] (bev).
+        camera_names: the ``N`` camera channels in the order of ``images``.
+        grid: the BEV grid of the rasters.
+    """
+    grid = grid if grid is not None else BEVGrid()
+    arrays = {
+        "format": np.array(PREVIEW_FORMAT),
+        "sample_tokens": np.array(list(sample_tokens)),
+        "camera_names": np.array(list(camera_names)),
+        "images": np.asarray(images, np.uint8),
+        "tasks": np.array(list(probs)),
+        "grid": np.array([*grid.x_bounds, *grid.y_bounds, grid.resolution], np.float64),
+    }
+    for task in probs:
+        arrays[f"seg_{task}"] = np.asarray(targets[task]["seg"], bool)
+        arrays[f"valid_{task}"] = np.asarray(targets[task]["valid"], bool)
+        # 8 bits keep the 0.5 threshold exact (128/255 > 0.5) at a tenth of the size.
+        arrays[f"prob_{task}"] = np.round(np.clip(np.asarray(probs[task], np.float32), 0, 1) * 255).astype(
+            np.uint8
+        )
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_preview(path: str | Path) -> dict:
+    """Read a preview file: ``{"sample_tokens", "camera_names", "images", "tasks", "grid", "targets", "probs"}``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"preview {path} does not exist; re-run bevkit eval with preview samples")
+    with np.load(path, allow_pickle=False) as data:
+        if int(data["format"]) != PREVIEW_FORMAT:
+            raise ValueError(
+                f"preview {path} has format {int(data['format'])}, this bevkit reads {PREVIEW_FORMAT}"
+            )
+        tasks = [str(t) for t in data["tasks"]]
+        x0, x1, y0, y1, res = (float(v) for v in data["grid"])
+        return {
+            "sample_tokens": [str(t) for t in data["sample_tokens"]],
+            "camera_names": [str(c) for c in data["camera_names"]],
+            "images": data["images"],
+            "tasks": tasks,
+            "grid": BEVGrid(x_bounds=(x0, x1), y_bounds=(y0, y1), resolution=res),
+            "targets": {t: {"seg": data[f"seg_{t}"], "valid": data[f"valid_{t}"]} for t in tasks},
+            "probs": {t: data[f"prob_{t}"].astype(np.float32) / 255.0 for t in tasks},
+        }
+
+
+# ----------------------------------------------------------------------------- predictions
+def _camera_mosaic(images: np.ndarray, camera_names: list[str]) -> np.ndarray:
+    """``[N, h, w, 3]`` -> ``[2h, 3w, 3]``: front-left, front, front-right over back-left, back, back-right."""
+    _, h, w, _ = images.shape
+    mosaic = np.zeros((2 * h, 3 * w, 3), np.uint8)
+    for r, row in enumerate(CAMERA_LAYOUT):
+        for c, name in enumerate(row):
+            if name in camera_names:
+                mosaic[r * h : (r + 1) * h, c * w : (c + 1) * w] = images[camera_names.index(name)]
+    return mosaic
+
+
+def _draw_ego(ax) -> None:
+    # The ego car around the origin (rear axle), pointing up: horizontal axis is ego y, vertical ego x.
+    ax.add_patch(
+        Rectangle((-0.9, -1.0), 1.8, 4.1, facecolor="white", edgecolor="black", linewidth=0.6, zorder=5)
+    )
+
+
+def plot_predictions(previews: list[tuple[str, dict]], out_path: str | Path, *, max_samples: int = 3) -> Path:
+    """The six cameras, the targets and every row's prediction for the same samples, side by side.
+
+    Args:
+        previews: ``[(label, load_preview(...)), ...]``, one per transform; all must show the
+            same samples on the same grid (the first one's cameras and targets are drawn).
+        out_path: the PNG to write.
+        max_samples: at most this many samples (rows of the figure).
+
+    A prediction is drawn where ``sigmoid > 0.5`` (what the IoU counts), with the target's
+    outline on top.
+    """
+    if not previews:
+        raise ValueError("plot_predictions needs at least one (label, preview) pair")
+    label0, first = previews[0]
+    for label, p in previews[1:]:
+        if p["sample_tokens"] != first["sample_tokens"]:
+            raise ValueError(
+                f"previews of {label0!r} and {label!r} show different samples; evaluate both on "
+                "the same validation split"
+            )
+        if p["grid"] != first["grid"]:
+            raise ValueError(f"previews of {label0!r} and {label!r} are on different BEV grids")
+    grid = first["grid"]
+    tasks = first["tasks"]
+    n = min(max_samples, len(first["sample_tokens"]))
+    if n < 1:
+        raise ValueError("the previews hold no samples")
+    extent = (grid.y_bounds[1], grid.y_bounds[0], grid.x_bounds[0], grid.x_bounds[1])
+    images = first["images"]
+    cam_aspect = (2 * images.shape[2]) / (3 * images.shape[3])
+    panel = 2.6
+    ncols = 2 + len(previews)
+    fig = Figure(figsize=(panel * (1 / cam_aspect) + panel * (ncols - 1), panel * n + 0.9), dpi=100)
+    widths = [1 / cam_aspect] + [1.0] * (ncols - 1)
+    gs = fig.add_gridspec(
+        n,
+        ncols,
+        width_ratios=widths,
+        wspace=0.06,
+        hspace=0.18,
+        left=0.02,
+        right=0.99,
+        top=1 - 0.45 / (panel * n + 0.9),
+        bottom=0.55 / (panel * n + 0.9),
+    )
+    for i in range(n):
+        ax = fig.add_subplot(gs[i, 0])
+        ax.imshow(_camera_mosaic(images[i], first["camera_names"]))
+        ax.set_axis_off()
+        if i == 0:
+            ax.set_title("cameras (front row, back row)", fontsize=9)
+        gt = {
+            t: {"seg": first["targets"][t]["seg"][i], "valid": first["targets"][t]["valid"][i]} for t in tasks
+        }
+        panels = [("ground truth", bev_overlay(gt), None)]
+        for label, p in previews:
+            pred = {
+                t: {"seg": p["probs"][t][i] > 0.5, "valid": np.ones_like(p["probs"][t][i], bool)}
+                for t in tasks
+            }
+            panels.append((label, bev_overlay(pred), gt))
+        for j, (title, image, outline) in enumerate(panels, start=1):
+            ax = fig.add_subplot(gs[i, j])
+            ax.imshow(image, extent=extent, interpolation="nearest")
+            if outline is not None:
+                for t in tasks:
+                    seg = outline[t]["seg"].astype(np.float32)
+                    if seg.any():
+                        # Cell centres in ego metres: rows run front to back, columns left to right.
+                        rows_x = grid.x_bounds[1] - (np.arange(seg.shape[0]) + 0.5) * grid.resolution
+                        cols_y = grid.y_bounds[1] - (np.arange(seg.shape[1]) + 0.5) * grid.resolution
+                        ax.contour(
+                            cols_y, rows_x, seg, levels=[0.5], colors="white", linewidths=0.5, alpha=0.9
+                        )
+            _draw_ego(ax)
+            ax.set_xlim(extent[0], extent[1])
+            ax.set_ylim(extent[2], extent[3])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(title, fontsize=9)
+    handles = [Patch(color=TASK_COLORS[t], label=t) for t in tasks if t in TASK_COLORS]
+    fig.legend(
+        handles=handles + [Patch(facecolor="none", edgecolor="grey", label="target outline")],
+        loc="lower center",
+        ncol=len(handles) + 1,
+        fontsize=8,
+        frameon=False,
+    )
+    return _save_figure(fig, out_path)
+
+
+# ----------------------------------------------------------------------------- charts
+def _headline_iou(result: dict, task: str) -> float | None:
+    entry = result["iou"].get(task, {}).get(visibility_key(headline_visibility(task)))
+    v = None if entry is None else entry.get("iou@0.5")
+    return None if v is None else 100.0 * v
+
+
+def _task_label(task: str) -> str:
+    vis = headline_visibility(task)
+    return task if task in MAP_TASKS or vis == 1 else f"{task} (vis>={vis})"
+
+
+def plot_iou_bars(rows: list[tuple[str, dict]], tasks, out_path: str | Path, *, title: str = "") -> Path:
+    """Grouped bars: IoU at 0.5 (%) per task (groups) and row (bars). ``rows`` = ``[(label, result)]``."""
+    tasks = list(tasks)
+    if not rows or not tasks:
+        raise ValueError("plot_iou_bars needs at least one row and one task")
+    fig = Figure(figsize=(1.6 + 1.3 * len(tasks) * max(1, len(rows)) / 2, 3.6), dpi=100)
+    ax = fig.add_subplot(1, 1, 1)
+    width = 0.8 / len(rows)
+    cmap = _row_colors(len(rows))
+    for k, (label, result) in enumerate(rows):
+        values = [_headline_iou(result, t) for t in tasks]
+        xs = np.arange(len(tasks)) + (k - (len(rows) - 1) / 2) * width
+        heights = [0.0 if v is None else v for v in values]
+        bars = ax.bar(xs, heights, width=width * 0.95, label=label, color=cmap[k])
+        for bar, v in zip(bars, values, strict=True):
+            text = "n/a" if v is None else f"{v:.1f}"
+            ax.annotate(
+                text,
+                (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                ha="center",
+                va="bottom",
+                fontsize=7,
+                xytext=(0, 1),
+                textcoords="offset points",
+            )
+    ax.set_xticks(np.arange(len(tasks)))
+    ax.set_xticklabels([_task_label(t) for t in tasks], fontsize=9)
+    ax.set_ylabel("IoU at 0.5 (%)")
+    top = max([v for _, r in rows for v in (_headline_iou(r, t) for t in tasks) if v is not None] + [1.0])
+    ax.set_ylim(0, top * 1.2)
+    ax.legend(fontsize=8, frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save_figure(fig, out_path)
+
+
+def plot_iou_vs_latency(
+    rows: list[tuple[str, dict]], tasks, out_path: str | Path, *, title: str = ""
+) -> Path:
+    """IoU at 0.5 (%) against batch-1 latency (ms): one panel per task, one point per row."""
+    tasks = list(tasks)
+    if not rows or not tasks:
+        raise ValueError("plot_iou_vs_latency needs at least one row and one task")
+    fig = Figure(figsize=(3.4 * len(tasks), 3.4), dpi=100)
+    colors = _row_colors(len(rows))
+    for j, task in enumerate(tasks):
+        ax = fig.add_subplot(1, len(tasks), j + 1)
+        for k, (label, result) in enumerate(rows):
+            iou, latency = _headline_iou(result, task), result.get("latency_ms")
+            if iou is None or latency is None:
+                continue
+            ax.scatter([latency], [iou], color=colors[k], s=36, zorder=3)
+            ax.annotate(label, (latency, iou), fontsize=7, xytext=(4, 3), textcoords="offset points")
+        ax.set_xlabel(f"latency (ms, batch 1, {rows[0][1].get('device', '?').split(' (')[0]})")
+        ax.set_ylabel("IoU at 0.5 (%)")
+        ax.set_title(_task_label(task), fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.margins(x=0.25, y=0.25)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save_figure(fig, out_path)
+
+
+def _row_colors(n: int) -> list:
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10"]
+    return [cmap(i % 10) for i in range(max(1, n))]
