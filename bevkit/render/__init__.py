@@ -1,1 +1,24 @@
-"""render"""
+"""Differentiable Gaussian rasteriser: pinhole and orthographic (BEV) cameras, any channel count.
+
+Imports only :mod:`bevkit.geometry`. The rules are gsplat 1.5.3's; the pure-PyTorch backend
+runs on CPU and CUDA, and gsplat is used on CUDA when installed. See ``docs/rasteriser.md``.
+"""
+
+from .api import BACKENDS, RenderOutput, rasterize_gaussians, rasterize_gaussians_batched, select_backend
+from .cameras import OrthoCamera, PinholeCamera
+from .projection import Projection, project_gaussians, quat_scale_to_covariance
+from .rasterize_torch import rasterize_sorted
+
+__all__ = [
+    "BACKENDS",
+    "OrthoCamera",
+    "PinholeCamera",
+    "Projection",
+    "RenderOutput",
+    "project_gaussians",
+    "quat_scale_to_covariance",
+    "rasterize_gaussians",
+    "rasterize_gaussians_batched",
+    "rasterize_sorted",
+    "select_backend",
+]

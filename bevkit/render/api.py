@@ -1,0 +1,234 @@
+"""Render 3D Gaussians with any number of feature channels through pinhole or ortho cameras.
+
+``rasterize_gaussians`` renders one view, ``rasterize_gaussians_batched`` several (the six
+surround views of pre-training). Both return a :class:`RenderOutput` with the features,
+the accumulated depth (alpha-blended camera z, not divided by alpha: gsplat's "D") and the
+alpha ``1 - T``. The rules are gsplat 1.5.3's; see ``docs/rasteriser.md``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from .cameras import OrthoCamera, PinholeCamera
+from .projection import EPS2D, project_gaussians, quat_scale_to_covariance
+from .rasterize_torch import DEFAULT_LANE_BUDGET, rasterize_sorted
+
+__all__ = ["RenderOutput", "rasterize_gaussians", "rasterize_gaussians_batched", "select_backend", "BACKENDS"]
+
+BACKENDS = ("auto", "torch", "gsplat")
+# A 2D standard deviation this many times the image size covers the whole image almost
+# uniformly; it is nearly always a unit mistake in the scales.
+_ABSURD_FOOTPRINT = 16.0
+
+
+@dataclass
+class RenderOutput:
+    """A render: ``features [(V,) H, W, C]``, ``depth [(V,) H, W]``, ``alpha [(V,) H, W]``."""
+
+    features: torch.Tensor
+    depth: torch.Tensor
+    alpha: torch.Tensor
+
+
+def gsplat_available() -> bool:
+    """Whether gsplat is installed (looked up without importing it)."""
+    return importlib.util.find_spec("gsplat") is not None
+
+
+def select_backend(backend: str, device: torch.device, dtype: torch.dtype) -> str:
+    """Resolve ``"auto"`` from the device, the dtype and the installed packages.
+
+    ``"auto"`` is gsplat for CUDA float32 tensors when gsplat is installed, torch
+    otherwise. Asking for gsplat where it cannot run is an error, decided before any call.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        return "torch"
+    usable = device.type == "cuda" and dtype == torch.float32
+    if backend == "auto":
+        return "gsplat" if usable and gsplat_available() else "torch"
+    if device.type != "cuda":
+        raise ValueError(f"backend='gsplat' needs CUDA tensors (gsplat has no CPU rasteriser), got device "
+                         f"{device}; use backend='torch' or 'auto' on CPU")
+    if dtype != torch.float32:
+        raise ValueError(f"backend='gsplat' needs float32 tensors, got {dtype}; use backend='torch'")
+    if not gsplat_available():
+        raise ValueError("backend='gsplat' needs the gsplat package: pip install 'bevkit[gsplat]' "
+                         "(gsplat==1.5.3), or use backend='torch'")
+    return "gsplat"
+
+
+def _check_finite(name: str, t: torch.Tensor | None) -> None:
+    if t is not None and not torch.isfinite(t).all():
+        bad = int((~torch.isfinite(t)).sum())
+        raise ValueError(f"{name} has {bad} NaN or inf entries; clean the Gaussians before rendering")
+
+
+def _check_inputs(means, opacities, features, covariances, quats, scales, background, width, height, per_view):
+    lead = means.shape[:1] if per_view else ()
+    if means.dim() != len(lead) + 2 or means.shape[-1] != 3:
+        raise ValueError(f"means must be {'[V, N, 3]' if per_view else '[N, 3]'}, got {tuple(means.shape)}")
+    N = means.shape[-2]
+    if (covariances is None) == (quats is None and scales is None):
+        raise ValueError("pass either covariances [N, 3, 3] or quats [N, 4] plus scales [N, 3], not both or neither")
+    if covariances is None and (quats is None or scales is None):
+        raise ValueError("quats and scales go together: pass both [N, 4] and [N, 3]")
+    expected = {"opacities": (opacities, (N,)), "features": (features, (N, None)),
+                "covariances": (covariances, (N, 3, 3)), "quats": (quats, (N, 4)), "scales": (scales, (N, 3))}
+    for name, (t, shape) in expected.items():
+        if t is None:
+            continue
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        full = tuple(lead) + shape
+        if t.dim() != len(full) or any(s is not None and s != d for s, d in zip(full, t.shape, strict=True)):
+            want = "[" + ", ".join("C" if s is None else str(s) for s in full) + "]"
+            raise ValueError(f"{name} must be {want} to match means {tuple(means.shape)}, got {tuple(t.shape)}")
+        if t.device != means.device:
+            raise ValueError(f"{name} is on {t.device} but means is on {means.device}; move them to one device")
+    for name, t in (("means", means), ("opacities", opacities), ("features", features),
+                    ("covariances", covariances), ("quats", quats), ("scales", scales), ("background", background)):
+        _check_finite(name, t)
+    if opacities.numel() and (opacities.min() < 0 or opacities.max() > 1):
+        raise ValueError(f"opacities must lie in [0, 1] (apply a sigmoid first), got range "
+                         f"[{float(opacities.min()):.4g}, {float(opacities.max()):.4g}]")
+    if int(width) <= 0 or int(height) <= 0:
+        raise ValueError(f"width and height must be positive, got {width} x {height}")
+
+
+def _render_one_torch(means, opacities, features, camera, width, height, covariances, background,
+                      near, far, eps2d, lane_budget) -> RenderOutput:
+    C = features.shape[-1]
+    proj = project_gaussians(means, covariances, camera, width, height, opacities=opacities,
+                             eps2d=eps2d, near=near, far=far)
+    idx = torch.nonzero(proj.visible).squeeze(1)
+    with torch.no_grad():
+        sigma_max = proj.cov2d[idx].diagonal(dim1=-2, dim2=-1).amax(dim=-1).clamp_min(0).sqrt() if idx.numel() else None
+    if sigma_max is not None:
+        absurd = int((sigma_max > _ABSURD_FOOTPRINT * max(width, height)).sum())
+        if absurd:
+            warnings.warn(f"{absurd} Gaussians have a 2D standard deviation over {_ABSURD_FOOTPRINT:g}x the "
+                          f"{width}x{height} image; check the scales' units. Each costs up to H*W pairs.",
+                          stacklevel=3)
+    depth = proj.depths[idx]
+    order = torch.sort(depth.detach(), stable=True)[1]
+    idx, depth = idx[order], depth[order]
+    ones = torch.ones_like(depth)[:, None]
+    stacked = torch.cat([features[idx], depth[:, None], ones], dim=1)
+    out = rasterize_sorted(proj.means2d[idx], proj.conics[idx], opacities[idx], stacked, height, width,
+                           lane_budget=lane_budget)
+    alpha = out[..., C + 1]
+    feats = out[..., :C]
+    if background is not None:
+        feats = feats + (1.0 - alpha)[..., None] * background
+    return RenderOutput(features=feats, depth=out[..., C], alpha=alpha)
+
+
+def rasterize_gaussians(means: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
+                        camera: PinholeCamera | OrthoCamera, width: int, height: int, *,
+                        covariances: torch.Tensor | None = None, quats: torch.Tensor | None = None,
+                        scales: torch.Tensor | None = None, background: torch.Tensor | None = None,
+                        backend: str = "auto", near: float = 0.01, far: float = 1e10, eps2d: float = EPS2D,
+                        lane_budget: int = DEFAULT_LANE_BUDGET) -> RenderOutput:
+    """Render Gaussians through one camera.
+
+    Args:
+        means: ``[N, 3]`` in the camera's world frame (ego for bevkit).
+        opacities: ``[N]`` in ``[0, 1]``.
+        features: ``[N, C]``, any number of channels (colour, DINO features, ...).
+        camera: a :class:`PinholeCamera` or an :class:`OrthoCamera` (``OrthoCamera.bev``).
+        width, height: image size in pixels; for the BEV camera ``grid.n_y`` x ``grid.n_x``.
+        covariances: ``[N, 3, 3]`` world-frame covariances, or
+        quats: ``[N, 4]`` ``(w, x, y, z)`` and scales ``[N, 3]`` (standard deviations, metres).
+        background: ``[C]``, added as ``T * background``.
+        backend: ``"auto"``, ``"torch"`` or ``"gsplat"`` (see :func:`select_backend`).
+        near, far: depth cull planes; eps2d: the 2D blur gsplat adds (0.3 px^2).
+        lane_budget: torch backend only; candidate lanes per chunk, which bounds memory.
+
+    Returns:
+        :class:`RenderOutput` with ``features [H, W, C]``, ``depth [H, W]``, ``alpha [H, W]``,
+        differentiable in means, covariances (or quats and scales), opacities and features.
+    """
+    out = rasterize_gaussians_batched(
+        means, opacities, features, [camera], width, height, covariances=covariances, quats=quats,
+        scales=scales, background=None if background is None else background[None], backend=backend,
+        near=near, far=far, eps2d=eps2d, lane_budget=lane_budget)
+    return RenderOutput(features=out.features[0], depth=out.depth[0], alpha=out.alpha[0])
+
+
+def rasterize_gaussians_batched(means: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
+                                cameras: Sequence[PinholeCamera | OrthoCamera], width: int, height: int, *,
+                                covariances: torch.Tensor | None = None, quats: torch.Tensor | None = None,
+                                scales: torch.Tensor | None = None, background: torch.Tensor | None = None,
+                                backend: str = "auto", near: float = 0.01, far: float = 1e10,
+                                eps2d: float = EPS2D, lane_budget: int = DEFAULT_LANE_BUDGET) -> RenderOutput:
+    """Render Gaussians through ``V`` cameras of one image size.
+
+    The Gaussians are shared by all views (``means [N, 3]`` and the rest without a view
+    dim) or given per view (``means [V, N, 3]``, ``opacities [V, N]``, ``features [V, N, C]``,
+    ...); when any input has the view dim, the inputs without it are shared by all views.
+    ``background`` is ``[C]`` or ``[V, C]``. Returns :class:`RenderOutput` with
+    ``features [V, H, W, C]``, ``depth [V, H, W]`` and ``alpha [V, H, W]``.
+    """
+    cameras = list(cameras)
+    if not cameras:
+        raise ValueError("cameras is empty; pass at least one PinholeCamera or OrthoCamera")
+    for i, cam in enumerate(cameras):
+        if not isinstance(cam, PinholeCamera | OrthoCamera):
+            raise TypeError(f"cameras[{i}] must be a PinholeCamera or an OrthoCamera, got {type(cam).__name__}")
+    if not isinstance(means, torch.Tensor):
+        raise TypeError(f"means must be a torch.Tensor, got {type(means).__name__}")
+    V = len(cameras)
+    base_dims = {"means": (means, 2), "opacities": (opacities, 1), "features": (features, 2),
+                 "covariances": (covariances, 3), "quats": (quats, 2), "scales": (scales, 2)}
+    per_view = any(isinstance(t, torch.Tensor) and t.dim() == d + 1 for t, d in base_dims.values())
+    for name, (t, d) in base_dims.items():
+        if per_view and isinstance(t, torch.Tensor) and t.dim() == d + 1 and t.shape[0] != V:
+            raise ValueError(f"{name} is per view with V={t.shape[0]} but {V} cameras were given")
+
+    def lift(t: torch.Tensor | None, base_dim: int) -> torch.Tensor | None:
+        # A tensor without the view dim is shared by every view.
+        if t is None or not per_view or t.dim() != base_dim:
+            return t
+        return t.expand(V, *t.shape)
+
+    means, opacities, features = lift(means, 2), lift(opacities, 1), lift(features, 2)
+    covariances, quats, scales = lift(covariances, 3), lift(quats, 2), lift(scales, 2)
+    width, height = int(width), int(height)
+    _check_inputs(means, opacities, features, covariances, quats, scales, background, width, height, per_view)
+    C = features.shape[-1]
+    if background is not None:
+        if background.dim() == 1:
+            background = background.expand(V, C)
+        if background.shape != (V, C):
+            raise ValueError(f"background must be [C] or [V, C] = [{V}, {C}], got {tuple(background.shape)}")
+        background = background.to(device=means.device, dtype=means.dtype)
+
+    chosen = select_backend(backend, means.device, means.dtype)
+    if chosen == "gsplat":
+        from .gsplat_backend import rasterize_gsplat
+
+        feats, depth, alpha = rasterize_gsplat(means, opacities, features, cameras, width, height,
+                                               covariances=covariances, quats=quats, scales=scales,
+                                               background=background, near=near, far=far, eps2d=eps2d)
+        return RenderOutput(features=feats, depth=depth, alpha=alpha)
+
+    if covariances is None:
+        covariances = quat_scale_to_covariance(quats, scales)
+    renders = []
+    for v, cam in enumerate(cameras):
+        pick = (lambda t, v=v: t[v]) if per_view else (lambda t: t)
+        renders.append(_render_one_torch(
+            pick(means), pick(opacities), pick(features), cam.to(device=means.device, dtype=means.dtype),
+            width, height, pick(covariances), None if background is None else background[v],
+            near, far, eps2d, lane_budget))
+    return RenderOutput(features=torch.stack([r.features for r in renders]),
+                        depth=torch.stack([r.depth for r in renders]),
+                        alpha=torch.stack([r.alpha for r in renders]))

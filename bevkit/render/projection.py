@@ -1,0 +1,127 @@
+"""Projection of 3D Gaussians into a camera: EWA for pinhole, a linear map for ortho.
+
+The rules are gsplat 1.5.3's (``fully_fused_projection``): the 2D covariance is
+``J W Sigma W^T J^T`` plus ``eps2d`` on both diagonal entries, the conic is its inverse,
+the radius is ``ceil(3.33 sqrt(diag))`` per axis, and a Gaussian is culled when its depth
+is outside ``(near, far)``, its blurred 2D covariance has ``det <= 0``, its opacity is below
+1/255 or its 3.33-sigma box misses the image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .cameras import OrthoCamera, PinholeCamera
+
+__all__ = ["Projection", "quat_scale_to_covariance", "project_gaussians", "EPS2D", "ALPHA_MIN", "RADIUS_SIGMAS"]
+
+EPS2D = 0.3
+ALPHA_MIN = 1.0 / 255.0
+RADIUS_SIGMAS = 3.33
+
+
+@dataclass
+class Projection:
+    """Gaussians projected into one camera; every field is indexed like the input Gaussians.
+
+    Attributes:
+        means2d: ``[N, 2]`` pixel position ``(u, v)`` of each mean.
+        cov2d: ``[N, 2, 2]`` 2D covariance in pixels^2, including ``eps2d``.
+        conics: ``[N, 3]`` ``(a, b, c)``, the inverse of ``cov2d``: ``[[a, b], [b, c]]``.
+        depths: ``[N]`` camera z (the blending order and the rendered depth).
+        radii: ``[N, 2]`` int32 box half-sizes in pixels, 0 where culled (gsplat's ``radii``).
+        visible: ``[N]`` bool, the Gaussians that survive culling.
+    """
+
+    means2d: torch.Tensor
+    cov2d: torch.Tensor
+    conics: torch.Tensor
+    depths: torch.Tensor
+    radii: torch.Tensor
+    visible: torch.Tensor
+
+
+def quat_scale_to_covariance(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """``Sigma = R S S R^T`` from quaternions ``[N, 4]`` ``(w, x, y, z)`` and scales ``[N, 3]``.
+
+    Quaternions are normalised first (a zero quaternion gives the identity rotation, as
+    in gsplat). Returns ``[N, 3, 3]`` in the frame the quaternions rotate into.
+    """
+    q = F.normalize(quats, p=2, dim=-1)
+    w, x, y, z = q.unbind(-1)
+    R = torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(q.shape[:-1] + (3, 3))
+    M = R * scales.unsqueeze(-2)
+    return M @ M.transpose(-1, -2)
+
+
+def project_gaussians(means: torch.Tensor, covariances: torch.Tensor, camera: PinholeCamera | OrthoCamera,
+                      width: int, height: int, *, opacities: torch.Tensor | None = None,
+                      eps2d: float = EPS2D, near: float = 0.01, far: float = 1e10) -> Projection:
+    """Project Gaussians ``means [N, 3]``, ``covariances [N, 3, 3]`` (world frame) into ``camera``.
+
+    Differentiable in ``means`` and ``covariances``. Culled Gaussians keep finite values
+    (their depth is replaced by 1 before any division), so no NaN reaches the gradients.
+    ``opacities [N]``, when given, adds gsplat's opacity cull (``< 1/255``).
+    """
+    dtype = means.dtype
+    W2C = camera.world_to_cam.to(device=means.device, dtype=dtype)
+    R, t = W2C[:3, :3], W2C[:3, 3]
+    means_c = means @ R.T + t
+    sym = 0.5 * (covariances + covariances.transpose(-1, -2))
+    cov_c = R @ sym @ R.T
+    x, y, z = means_c.unbind(-1)
+    in_depth = (z > near) & (z < far)
+
+    K = camera.intrinsics.to(device=means.device, dtype=dtype)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    zeros = torch.zeros_like(z)
+    if isinstance(camera, OrthoCamera):
+        means2d = torch.stack([fx * x + cx, fy * y + cy], dim=-1)
+        J = torch.stack([fx + zeros, zeros, zeros, zeros, fy + zeros, zeros], dim=-1).reshape(-1, 2, 3)
+    elif isinstance(camera, PinholeCamera):
+        z_safe = torch.where(in_depth, z, torch.ones_like(z))
+        means2d = torch.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], dim=-1)
+        # gsplat clamps the Jacobian's x/z, y/z to 1.3x the field of view so that
+        # Gaussians far outside the image do not get absurd footprints.
+        tan_fovx, tan_fovy = 0.5 * width / fx, 0.5 * height / fy
+        lim_x_pos, lim_x_neg = (width - cx) / fx + 0.3 * tan_fovx, cx / fx + 0.3 * tan_fovx
+        lim_y_pos, lim_y_neg = (height - cy) / fy + 0.3 * tan_fovy, cy / fy + 0.3 * tan_fovy
+        tx = z_safe * torch.clamp(x / z_safe, min=-lim_x_neg, max=lim_x_pos)
+        ty = z_safe * torch.clamp(y / z_safe, min=-lim_y_neg, max=lim_y_pos)
+        J = torch.stack([fx / z_safe, zeros, -fx * tx / z_safe ** 2,
+                         zeros, fy / z_safe, -fy * ty / z_safe ** 2], dim=-1).reshape(-1, 2, 3)
+    else:
+        raise TypeError(f"camera must be a PinholeCamera or an OrthoCamera, got {type(camera).__name__}")
+
+    cov2d = J @ cov_c @ J.transpose(-1, -2) + eps2d * torch.eye(2, dtype=dtype, device=means.device)
+    det = cov2d[:, 0, 0] * cov2d[:, 1, 1] - cov2d[:, 0, 1] * cov2d[:, 1, 0]
+    finite = torch.isfinite(cov2d).flatten(1).all(dim=1) & torch.isfinite(det)
+    valid = in_depth & (det > 0) & finite
+    det_safe = torch.where(valid, det, torch.ones_like(det))
+    conics = torch.stack([cov2d[:, 1, 1] / det_safe,
+                          -0.5 * (cov2d[:, 0, 1] + cov2d[:, 1, 0]) / det_safe,
+                          cov2d[:, 0, 0] / det_safe], dim=-1)
+
+    with torch.no_grad():
+        diag = torch.stack([cov2d[:, 0, 0], cov2d[:, 1, 1]], dim=-1)
+        diag = torch.where(valid[:, None], diag, torch.zeros_like(diag)).clamp_min(0)
+        # Clamped before the int cast so an absurd footprint cannot overflow int32.
+        radius = torch.ceil(RADIUS_SIGMAS * diag.sqrt()).clamp_max(2.0 ** 30)
+        m2d = means2d.detach()
+        inside = ((m2d[:, 0] + radius[:, 0] > 0) & (m2d[:, 0] - radius[:, 0] < width)
+                  & (m2d[:, 1] + radius[:, 1] > 0) & (m2d[:, 1] - radius[:, 1] < height))
+        visible = valid & inside
+        if opacities is not None:
+            visible &= opacities.detach() >= ALPHA_MIN
+        radii = torch.where(visible[:, None], radius, torch.zeros_like(radius)).to(torch.int32)
+    return Projection(means2d=means2d, cov2d=cov2d, conics=conics, depths=z, radii=radii, visible=visible)
