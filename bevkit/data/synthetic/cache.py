@@ -1,0 +1,125 @@
+"""Where the default demo world lives, and generating it on first use.
+
+``default_data_root()``: ``$BEVKIT_DATA_ROOT`` if set, else ``$BEVKIT_CACHE_DIR/synthetic-v1``,
+else ``~/.cache/bevkit/synthetic-v1``. ``ensure_default_world()`` generates the demo world
+there when it is missing or stale (its ``bevkit_world.json`` marker does not match), under
+an exclusive lock so that two processes never generate it twice: the second one waits and
+uses the first one's world.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from contextlib import contextmanager
+from dataclasses import asdict
+from pathlib import Path
+
+from .world import GENERATOR_VERSION, SYNTHETIC_VERSION, WORLD_MARKER, WorldConfig, generate_world
+
+__all__ = [
+    "DEFAULT_WORLD",
+    "default_data_root",
+    "ensure_default_world",
+    "read_world_marker",
+    "world_is_current",
+]
+
+DATA_ROOT_ENV = "BEVKIT_DATA_ROOT"
+CACHE_DIR_ENV = "BEVKIT_CACHE_DIR"
+_CACHE_NAME = "synthetic-v1"
+
+# The demo world: 18 train and 6 val scenes of 10 keyframes, 800 x 450 images.
+DEFAULT_WORLD = WorldConfig(
+    num_scenes=24,
+    samples_per_scene=10,
+    seed=0,
+    image_width=800,
+    image_height=450,
+    val_fraction=0.25,
+    lidar_beams=32,
+    sweeps_per_sample=1,
+)
+
+
+def default_data_root() -> Path:
+    """The data root commands use when none is given (see the module docstring)."""
+    root = os.environ.get(DATA_ROOT_ENV)
+    if root:
+        return Path(root).expanduser()
+    cache = os.environ.get(CACHE_DIR_ENV)
+    base = Path(cache).expanduser() if cache else Path.home() / ".cache" / "bevkit"
+    return base / _CACHE_NAME
+
+
+def read_world_marker(root) -> dict | None:
+    """The ``bevkit_world.json`` of a generated world, or None if absent or unreadable."""
+    try:
+        with open(Path(root) / WORLD_MARKER, encoding="utf-8") as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
+def world_is_current(root, config: WorldConfig = DEFAULT_WORLD) -> bool:
+    """True if ``root`` holds a complete world of this generator version and these sizes."""
+    marker = read_world_marker(root)
+    if not marker:
+        return False
+    expected = {"generator_version": GENERATOR_VERSION, "version": SYNTHETIC_VERSION, **asdict(config)}
+    return all(marker.get(k) == v for k, v in expected.items()) and (Path(root) / SYNTHETIC_VERSION).is_dir()
+
+
+@contextmanager
+def _exclusive_lock(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: the atomic rename alone keeps the world whole
+            yield
+            return
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def ensure_default_world(progress: bool = True) -> Path:
+    """The default data root, with the demo world generated there on first use.
+
+    If ``$BEVKIT_DATA_ROOT`` names a non-empty directory that is not a generated world
+    (real nuScenes, say), it is returned untouched.
+    """
+    root = default_data_root()
+    user_root = bool(os.environ.get(DATA_ROOT_ENV))
+    if world_is_current(root):
+        return root
+    if user_root and root.is_dir() and any(root.iterdir()) and read_world_marker(root) is None:
+        return root
+    with _exclusive_lock(root.parent / f".{root.name}.lock"):
+        if world_is_current(root):  # another process generated it while we waited
+            return root
+        c = DEFAULT_WORLD
+        print(
+            f"bevkit: generating the synthetic demo world ({c.num_scenes} scenes x {c.samples_per_scene} "
+            f"samples, {c.image_width}x{c.image_height}) in {root} (a few minutes, once); set "
+            f"{DATA_ROOT_ENV} to use other data or {CACHE_DIR_ENV} to move the cache",
+            file=sys.stderr,
+        )
+        generate_world(
+            root,
+            num_scenes=c.num_scenes,
+            samples_per_scene=c.samples_per_scene,
+            seed=c.seed,
+            image_width=c.image_width,
+            image_height=c.image_height,
+            val_fraction=c.val_fraction,
+            lidar_beams=c.lidar_beams,
+            sweeps_per_sample=c.sweeps_per_sample,
+            progress=progress,
+            overwrite=True,
+        )
+    return root

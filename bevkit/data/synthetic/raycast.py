@@ -1,0 +1,318 @@
+"""Analytic ray casting against the ground plane, boxes, vertical cylinders and spheres.
+
+Every ray of a :class:`RayGrid` starts at one origin (a camera centre or the lidar), so the
+per-object work is a handful of array operations on the rays inside the object's screen
+rectangle, never on the whole image. For a pinhole camera the rays are ``K^-1 [u, v, 1]``
+(camera z = 1), so the ray parameter ``t`` *is* the z-depth; for the lidar the rays are
+unit vectors and ``t`` is the range.
+
+Frames: ray directions and origins are in the global frame (metres, z up, ground at z = 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .objects import BOX, CYLINDER, SPHERE, SceneObject
+
+__all__ = ["RayGrid", "PlacedObject", "place_object", "cast_rays", "CastResult", "GROUND_ID", "SKY_ID"]
+
+GROUND_ID = 0
+SKY_ID = -1
+_EPS = 1e-4
+
+
+@dataclass
+class PlacedObject:
+    """A :class:`SceneObject` at one instant: its parts in global coordinates.
+
+    Attributes:
+        index: object id in the id buffers (1-based; 0 is the ground, -1 the sky).
+        corners: ``[8, 3]`` global corners of a box that bounds every part.
+        parts: per part ``(shape, params)``; box ``(cx, cy, cz, cos_yaw, sin_yaw, hx, hy, hz)``,
+            cylinder ``(cx, cy, radius, z0, z1)``, sphere ``(cx, cy, cz, radius)``.
+        source: the object.
+        pose: ``(x, y, yaw)``.
+    """
+
+    index: int
+    corners: np.ndarray
+    parts: list[tuple[int, tuple]]
+    source: SceneObject
+    pose: tuple[float, float, float]
+
+
+def place_object(ob: SceneObject, index: int, t: float) -> PlacedObject:
+    """Put ``ob`` where it is at time ``t`` (seconds)."""
+    x, y, yaw = ob.pose(t)
+    c, s = math.cos(yaw), math.sin(yaw)
+    parts = []
+    for p in ob.parts:
+        px, py, pz = p.center
+        gx, gy = x + c * px - s * py, y + s * px + c * py
+        if p.shape == BOX:
+            parts.append((BOX, (gx, gy, pz, c, s, *p.dims)))
+        elif p.shape == CYLINDER:
+            r, z0, z1 = p.dims
+            parts.append((CYLINDER, (gx, gy, r, z0, z1)))
+        else:
+            parts.append((SPHERE, (gx, gy, pz, p.dims[0])))
+    lo, hi = ob.bounds
+    cx = np.array([lo[0], hi[0], hi[0], lo[0], lo[0], hi[0], hi[0], lo[0]])
+    cy = np.array([lo[1], lo[1], hi[1], hi[1], lo[1], lo[1], hi[1], hi[1]])
+    cz = np.array([lo[2]] * 4 + [hi[2]] * 4)
+    corners = np.stack([x + c * cx - s * cy, y + s * cx + c * cy, cz], axis=1)
+    return PlacedObject(index, corners, parts, ob, (x, y, yaw))
+
+
+class RayGrid:
+    """Rays on a ``[R, C]`` grid sharing one global origin.
+
+    Subclasses say which rectangles of the grid can see a set of points (``rects``).
+    """
+
+    def __init__(self, origin: np.ndarray, directions: np.ndarray):
+        self.origin = np.asarray(origin, dtype=np.float64)
+        d = np.asarray(directions, dtype=np.float32)
+        self.dx = np.ascontiguousarray(d[..., 0])
+        self.dy = np.ascontiguousarray(d[..., 1])
+        self.dz = np.ascontiguousarray(d[..., 2])
+        self.dxy2 = self.dx * self.dx + self.dy * self.dy
+        self.dd = self.dxy2 + self.dz * self.dz
+        self.shape = self.dx.shape
+
+    def rects(self, corners: np.ndarray) -> list[tuple[slice, slice]]:
+        """Grid rectangles holding every ray that can hit the convex hull of ``corners [8, 3]``."""
+        raise NotImplementedError
+
+
+class CameraRays(RayGrid):
+    """A pinhole camera: ray ``(i, j)`` goes through pixel centre ``(j + 0.5, i + 0.5)``.
+
+    Args:
+        K: ``[3, 3]`` intrinsics for ``(height, width)``.
+        cam_to_global: ``[4, 4]``.
+    """
+
+    def __init__(
+        self,
+        K: np.ndarray,
+        cam_to_global: np.ndarray,
+        height: int,
+        width: int,
+        rays_cam: np.ndarray | None = None,
+    ):
+        self.K = np.asarray(K, dtype=np.float64)
+        self.cam_to_global = np.asarray(cam_to_global, dtype=np.float64)
+        self.height, self.width = height, width
+        if rays_cam is None:
+            rays_cam = camera_rays(self.K, height, width)
+        R = self.cam_to_global[:3, :3].astype(np.float32)
+        d = np.empty((height, width, 3), dtype=np.float32)
+        for k in range(3):
+            d[..., k] = rays_cam[..., 0] * R[k, 0] + rays_cam[..., 1] * R[k, 1] + rays_cam[..., 2] * R[k, 2]
+        super().__init__(self.cam_to_global[:3, 3], d)
+        self.world_to_cam = np.linalg.inv(self.cam_to_global)
+
+    def rects(self, corners):
+        p = corners @ self.world_to_cam[:3, :3].T + self.world_to_cam[:3, 3]
+        z = p[:, 2]
+        if np.all(z <= 0.05):
+            return []
+        if np.any(z <= 0.05):
+            # The object straddles the camera plane: its image can reach anywhere.
+            return [(slice(0, self.height), slice(0, self.width))]
+        uvw = p @ self.K.T
+        u, v = uvw[:, 0] / z, uvw[:, 1] / z
+        # Pixel j's centre is j + 0.5: the centres inside [min, max].
+        c0 = max(0, math.ceil(u.min() - 0.5))
+        c1 = min(self.width, math.floor(u.max() - 0.5) + 1)
+        r0 = max(0, math.ceil(v.min() - 0.5))
+        r1 = min(self.height, math.floor(v.max() - 0.5) + 1)
+        if c1 <= c0 or r1 <= r0:
+            return []
+        return [(slice(r0, r1), slice(c0, c1))]
+
+
+def camera_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
+    """``[H, W, 3]`` camera-frame rays ``K^-1 [u, v, 1]`` through the pixel centres (z = 1)."""
+    K_inv = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    u = np.arange(width, dtype=np.float64) + 0.5
+    v = np.arange(height, dtype=np.float64) + 0.5
+    uu, vv = np.meshgrid(u, v)
+    pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+    rays = pix @ K_inv.T
+    return (rays / rays[..., 2:3]).astype(np.float32)
+
+
+class LidarRays(RayGrid):
+    """A spinning lidar: rows are beams (lowest elevation first), columns azimuths.
+
+    Column ``c`` looks at azimuth ``-pi + (c + 0.5) * 2 pi / C`` in the lidar frame
+    (``atan2(y, x)``); the rays are unit vectors, so ``t`` is the range.
+    """
+
+    def __init__(self, elevations_deg: np.ndarray, num_azimuths: int, lidar_to_global: np.ndarray):
+        self.lidar_to_global = np.asarray(lidar_to_global, dtype=np.float64)
+        self.global_to_lidar = np.linalg.inv(self.lidar_to_global)
+        self.num_azimuths = num_azimuths
+        el = np.radians(np.asarray(elevations_deg, dtype=np.float64))
+        az = -math.pi + (np.arange(num_azimuths) + 0.5) * (2 * math.pi / num_azimuths)
+        ee, aa = np.meshgrid(el, az, indexing="ij")
+        self.dirs_lidar = np.stack([np.cos(ee) * np.cos(aa), np.cos(ee) * np.sin(aa), np.sin(ee)], -1)
+        d = self.dirs_lidar @ self.lidar_to_global[:3, :3].T
+        super().__init__(self.lidar_to_global[:3, 3], d)
+
+    def rects(self, corners):
+        p = corners @ self.global_to_lidar[:3, :3].T + self.global_to_lidar[:3, 3]
+        rows = slice(0, self.shape[0])
+        az = np.arctan2(p[:, 1], p[:, 0])
+        ref = math.atan2(p[:, 1].mean(), p[:, 0].mean())
+        rel = (az - ref + math.pi) % (2 * math.pi) - math.pi
+        lo, hi = ref + rel.min(), ref + rel.max()
+        if hi - lo > math.pi or np.hypot(p[:, 0], p[:, 1]).min() < 0.5:
+            return [(rows, slice(0, self.num_azimuths))]
+        step = 2 * math.pi / self.num_azimuths
+        c0 = math.ceil((lo + math.pi) / step - 0.5)
+        c1 = math.floor((hi + math.pi) / step - 0.5) + 1
+        if c1 <= c0:
+            return []
+        n = self.num_azimuths
+        out = []
+        # The column range may wrap around the seam behind the lidar.
+        if c0 < 0:
+            out.append((rows, slice(c0 % n, n)))
+            c0 = 0
+        if c1 > n:
+            out.append((rows, slice(0, c1 - n)))
+            c1 = n
+        if c1 > c0:
+            out.append((rows, slice(c0, c1)))
+        return out
+
+
+# ------------------------------------------------------------------------------- intersections
+def _hit_box(o, dx, dy, dz, params):
+    cx, cy, cz, c, s, hx, hy, hz = params
+    ox, oy, oz = o[0] - cx, o[1] - cy, o[2] - cz
+    lox, loy = c * ox + s * oy, -s * ox + c * oy
+    ldx = c * dx + s * dy
+    ldy = -s * dx + c * dy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ix, iy, iz = 1.0 / ldx, 1.0 / ldy, 1.0 / dz
+        t1, t2 = (-hx - lox) * ix, (hx - lox) * ix
+        tn, tf = np.minimum(t1, t2), np.maximum(t1, t2)
+        t1, t2 = (-hy - loy) * iy, (hy - loy) * iy
+        tn = np.maximum(tn, np.minimum(t1, t2))
+        tf = np.minimum(tf, np.maximum(t1, t2))
+        t1, t2 = (-hz - oz) * iz, (hz - oz) * iz
+        tn = np.maximum(tn, np.minimum(t1, t2))
+        tf = np.minimum(tf, np.maximum(t1, t2))
+        hit = (tn <= tf) & (tn > _EPS)
+    return np.where(hit, tn, np.inf)
+
+
+def _hit_cylinder(o, dx, dy, dz, dxy2, params):
+    cx, cy, r, z0, z1 = params
+    ox, oy, oz = o[0] - cx, o[1] - cy, o[2]
+    half_b = ox * dx + oy * dy
+    c = ox * ox + oy * oy - r * r
+    disc = half_b * half_b - dxy2 * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (-half_b - np.sqrt(disc)) / dxy2
+        z = oz + t * dz
+        side = (disc >= 0) & (t > _EPS) & (z >= z0) & (z <= z1)
+    out = np.where(side, t, np.inf)
+    # Caps: seen only from above the top (or below the bottom).
+    for zc, seen in ((z1, oz > z1), (z0, oz < z0)):
+        if not seen:
+            continue
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tc = (zc - oz) / dz
+            hx, hy = ox + tc * dx, oy + tc * dy
+            cap = (tc > _EPS) & (hx * hx + hy * hy <= r * r)
+        out = np.where(cap & (tc < out), tc, out)
+    return out
+
+
+def _hit_sphere(o, dx, dy, dz, dd, params):
+    cx, cy, cz, r = params
+    ox, oy, oz = o[0] - cx, o[1] - cy, o[2] - cz
+    half_b = ox * dx + oy * dy + oz * dz
+    c = ox * ox + oy * oy + oz * oz - r * r
+    disc = half_b * half_b - dd * c
+    with np.errstate(invalid="ignore"):
+        t = (-half_b - np.sqrt(disc)) / dd
+    return np.where((disc >= 0) & (t > _EPS), t, np.inf)
+
+
+def hit_part(shape: int, params: tuple, o, dx, dy, dz, dxy2, dd) -> np.ndarray:
+    """Ray parameter of the first hit of one part (``inf`` where missed), same shape as ``dx``."""
+    if shape == BOX:
+        return _hit_box(o, dx, dy, dz, params)
+    if shape == CYLINDER:
+        return _hit_cylinder(o, dx, dy, dz, dxy2, params)
+    return _hit_sphere(o, dx, dy, dz, dd, params)
+
+
+@dataclass
+class CastResult:
+    """What each ray of a grid hit first.
+
+    Attributes:
+        t: ``[R, C]`` float32 ray parameter of the first hit (z-depth for cameras, range for
+            the lidar); ``inf`` where nothing was hit within ``far``.
+        ids: ``[R, C]`` int32: ``-1`` sky, ``0`` ground, ``k >= 1`` object ``k``.
+        parts: ``[R, C]`` uint8 index of the winning part within its object.
+        unoccluded: ``{object id: rays that would hit it if nothing else were there}``.
+        rects: ``{object id: list of (rows, cols) slices it was tested on}``.
+    """
+
+    t: np.ndarray
+    ids: np.ndarray
+    parts: np.ndarray
+    unoccluded: dict[int, int]
+    rects: dict[int, list]
+
+
+def cast_rays(grid: RayGrid, objects: list[PlacedObject], far: float) -> CastResult:
+    """Z-buffer every object against the ground; objects are tested only in their rectangles."""
+    o = tuple(float(v) for v in grid.origin)  # Python floats keep the float32 arrays float32
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tg = (-o[2] / grid.dz).astype(np.float32)
+    ground = (grid.dz < 0) & (tg <= far)
+    t = np.where(ground, tg, np.float32(np.inf)).astype(np.float32)
+    ids = np.where(ground, GROUND_ID, SKY_ID).astype(np.int32)
+    parts = np.zeros(grid.shape, dtype=np.uint8)
+    unoccluded: dict[int, int] = {}
+    rects: dict[int, list] = {}
+    for ob in objects:
+        count = 0
+        rect_list = grid.rects(ob.corners)
+        for rs, cs in rect_list:
+            dx, dy, dz = grid.dx[rs, cs], grid.dy[rs, cs], grid.dz[rs, cs]
+            dxy2, dd = grid.dxy2[rs, cs], grid.dd[rs, cs]
+            best = None
+            best_part = None
+            for k, (shape, params) in enumerate(ob.parts):
+                tk = hit_part(shape, params, o, dx, dy, dz, dxy2, dd)
+                if best is None:
+                    best = tk
+                    best_part = np.zeros(tk.shape, dtype=np.uint8)
+                else:
+                    closer = tk < best
+                    best = np.where(closer, tk, best)
+                    best_part[closer] = k
+            best = np.where(best <= far, best, np.inf).astype(np.float32)
+            count += int(np.count_nonzero(np.isfinite(best)))
+            zb = t[rs, cs]
+            win = best < zb
+            zb[win] = best[win]
+            ids[rs, cs][win] = ob.index
+            parts[rs, cs][win] = best_part[win]
+        unoccluded[ob.index] = count
+        rects[ob.index] = rect_list
+    return CastResult(t, ids, parts, unoccluded, rects)
