@@ -110,7 +110,7 @@ class ReferenceDepth:
 
     def depth_file(self, channel: str, image_filename: str) -> Path:
         """The depth map file of one camera image (``png`` preferred, else ``npy``)."""
-        stem = Path(image_filename).name.split(".")[0]
+        stem = Path(image_filename).stem
         png = self.directory / channel / f"{stem}.png"
         if png.is_file() or self.kind == "exact":
             return png

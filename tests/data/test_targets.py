@@ -40,11 +40,8 @@ def reference_box_mask(box) -> np.ndarray:
     canvas_xy = (corners + 50.0) / 0.5  # canvas col = x from -50 m, row = y from -50 m
     canvas = NuScenesMapExplorer.mask_for_polygons(MultiPolygon([Polygon(canvas_xy)]),
                                                    np.zeros((N, N), np.uint8))
-    bev = np.zeros((N, N), np.uint8)
-    for r in range(N):  # the documented orientation, written out cell by cell
-        for c in range(N):
-            bev[r, c] = canvas[N - 1 - c, N - 1 - r]
-    return bev
+    r, c = np.meshgrid(np.arange(N), np.arange(N), indexing="ij")
+    return canvas[N - 1 - c, N - 1 - r]  # the documented orientation, as an explicit index map
 
 
 def is_vehicle(name: str, protocol: Protocol) -> bool:
