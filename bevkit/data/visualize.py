@@ -100,7 +100,7 @@ def draw_sample(sample: dict, protocol: Protocol, out_path, grid: BEVGrid | None
 
     fig = Figure(figsize=(16, 13.5), dpi=100, facecolor="white")
     outer = fig.add_gridspec(2, 1, height_ratios=[1.0, 1.55], hspace=0.12, left=0.05, right=0.93,
-                             top=0.94, bottom=0.08)
+                             top=0.91, bottom=0.08)
     cams = outer[0].subgridspec(2, 3, wspace=0.03, hspace=0.12)
     for r, row in enumerate(CAMERA_LAYOUT):
         for c, channel in enumerate(row):
@@ -182,7 +182,8 @@ def _draw_depth_points(ax, depth: np.ndarray, valid: np.ndarray, max_points: int
     if rows.size > max_points:  # dense depth: show a regular subsample, sparse lidar: every point
         keep = np.linspace(0, rows.size - 1, max_points).astype(int)
         rows, cols = rows[keep], cols[keep]
-    ax.scatter(cols + 0.5, rows + 0.5, c=depth[rows, cols], s=1.0, cmap="turbo", vmin=0, vmax=60, alpha=0.7)
+    ax.scatter(cols + 0.5, rows + 0.5, c=depth[rows, cols], s=0.6, cmap="turbo", vmin=0, vmax=60, alpha=0.5,
+               linewidths=0)
 
 
 def _draw_ego(ax) -> None:
