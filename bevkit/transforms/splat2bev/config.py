@@ -1,0 +1,215 @@
+"""Every switch of Splat2BEV as one dataclass, with the CPU and paper presets as data.
+
+The defaults are the CPU preset: a run of all three stages on the synthetic demo world fits
+in about 15 minutes on two cores. ``preset=paper`` applies :attr:`Splat2BEVConfig.PRESETS`
+``["paper"]`` (the paper's sizes, learning rates and epoch counts) under the user's overrides.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+__all__ = ["Splat2BEVConfig", "MONOCULAR_PRESETS", "RECONSTRUCTION_MODES"]
+
+#: ``"vits14"``: DINOv2 ViT-S/14 (Depth Anything V2's encoder); ``"tiny"``: the same family, CPU-sized.
+MONOCULAR_PRESETS = ("vits14", "tiny")
+#: ``"auto"``: re-render only while the reconstruction head trains (the pretrain stage);
+#: ``"always"``: re-render on every forward pass with grad; ``"never"``: not at all.
+RECONSTRUCTION_MODES = ("auto", "always", "never")
+
+
+@dataclass
+class Splat2BEVConfig:
+    """Hyper-parameters and switches of Splat2BEV.
+
+    Generator:
+        feature_dim: ``C``, channels of the feature vector ``f_j`` of every Gaussian.
+        gaussian_stride: 4 = one Gaussian per pixel of the 1/4-resolution grid; 1 = full resolution.
+        num_depth_candidates: ``D`` plane-sweep candidates, spaced linearly in inverse depth.
+        near, far: z-depth range of the candidates in metres.
+        multiview_channels: channels of the multi-view CNN and transformer (1/4 resolution).
+        attention_blocks: transformer blocks (windowed self-attention + ring-neighbour cross-attention).
+        attention_heads: heads of each attention.
+        attention_window: side of the square self-attention windows, in 1/4-resolution pixels.
+        cross_view_pool: neighbour tokens are average-pooled by this factor before cross-attention.
+        cost_volume_stride: stride of the plane sweep (4 = the Gaussian grid, 8 = half of it, upsampled).
+        matching_channels: channels of the features correlated by the plane sweep.
+        monocular_preset: ``"vits14"`` or ``"tiny"``.
+        monocular_weights: a local Depth Anything V2, DINOv2 (Meta format) or timm checkpoint, or None.
+        monocular_layers: ViT blocks taken as intermediate layers; empty = the preset's
+            (``[2, 5, 8, 11]`` for vits14).
+        monocular_input_scale: the ViT sees the images resized by this factor.
+        monocular_channels: channels of the monocular features after their 1 x 1 projection.
+        use_backbone_features: concatenate the shared image backbone's features into the U-Net input.
+        unet_channels: channels of the U-Net levels, finest first.
+        scale_min, scale_max: Gaussian scales span ``[scale_min, scale_max] * 0.1 * depth / f``
+            (MVSplat's pixel-footprint parametrisation, ``f`` at the Gaussian grid).
+
+    Pre-training:
+        reconstruction: ``"auto"``, ``"always"`` or ``"never"`` (see :data:`RECONSTRUCTION_MODES`).
+        render_stride: the input views are re-rendered at ``1 / render_stride`` of the image size.
+        distill: distil a frozen DINO teacher into the Gaussian features (needs ``teacher_weights``).
+        teacher_weights: a local DINOv2 ViT-S/14 checkpoint (Meta or timm format), or None (no distillation).
+        teacher_preset: architecture of the teacher, ``"vits14"`` (``"tiny"`` only for tests).
+        teacher_cache_dir: where teacher features are cached per image; None = ``$BEVKIT_CACHE`` or
+            ``~/.cache/bevkit``, under ``dino_teacher/``.
+        loss_render, loss_depth_l1, loss_depth_silog, loss_feat: weights of the four terms.
+        depth_min_valid: reference depths below this (metres) are ignored by the depth losses.
+
+    BEV projection:
+        bev_camera_height: height of the orthographic top-down camera in ego metres; Gaussians
+            above it are culled.
+        bev_opacity_channel, bev_height_channel, bev_colour_channel: extra BEV channels besides
+            the ``C`` features: the accumulated alpha, the alpha-blended ego height, the colour.
+        render_backend: passed to the rasteriser (``"auto"``, ``"torch"`` or ``"gsplat"``).
+
+    Stages:
+        pretrain_epochs, head_epochs, joint_epochs: epochs of the three stages.
+        pretrain_lr: the generator (multi-view branch, U-Net, heads, shared backbone) in pre-training.
+        monocular_lr: the monocular ViT in pre-training and joint fine-tuning.
+        head_lr: the BEV encoder and heads in the ``head`` stage.
+        joint_lr: everything but the monocular branch in ``joint`` (the paper prints 2e-6).
+    """
+
+    # ------------------------------------------------------------------ generator
+    feature_dim: int = 32
+    gaussian_stride: int = 4
+    num_depth_candidates: int = 32
+    near: float = 1.0
+    far: float = 60.0
+    multiview_channels: int = 32
+    attention_blocks: int = 1
+    attention_heads: int = 2
+    attention_window: int = 8
+    cross_view_pool: int = 8
+    cost_volume_stride: int = 8
+    matching_channels: int = 32
+    monocular_preset: str = "tiny"
+    monocular_weights: str | None = None
+    monocular_layers: list[int] = field(default_factory=list)
+    monocular_input_scale: float = 0.5
+    monocular_channels: int = 32
+    use_backbone_features: bool = True
+    unet_channels: list[int] = field(default_factory=lambda: [32, 48, 64])
+    scale_min: float = 0.5
+    scale_max: float = 15.0
+    # ------------------------------------------------------------------ pre-training
+    reconstruction: str = "auto"
+    render_stride: int = 4
+    distill: bool = True
+    teacher_weights: str | None = None
+    teacher_preset: str = "vits14"
+    teacher_cache_dir: str | None = None
+    loss_render: float = 1.0
+    loss_depth_l1: float = 0.2
+    loss_depth_silog: float = 0.8
+    loss_feat: float = 0.1
+    depth_min_valid: float = 0.1
+    # ------------------------------------------------------------------ BEV projection
+    bev_camera_height: float = 3.0
+    bev_opacity_channel: bool = True
+    bev_height_channel: bool = False
+    bev_colour_channel: bool = False
+    render_backend: str = "auto"
+    # ------------------------------------------------------------------ stages
+    pretrain_epochs: int = 2
+    head_epochs: int = 2
+    joint_epochs: int = 2
+    pretrain_lr: float = 2e-4
+    monocular_lr: float = 2e-6
+    head_lr: float = 2e-4
+    joint_lr: float = 2e-6
+
+    # Per-preset overrides (``transform.`` is prefixed by bevkit.config); "cpu" restates the defaults.
+    PRESETS: ClassVar[dict[str, list[str]]] = {
+        "cpu": [
+            "feature_dim=32",
+            "monocular_preset=tiny",
+            "cost_volume_stride=8",
+            "num_depth_candidates=32",
+            "pretrain_epochs=2",
+            "head_epochs=2",
+            "joint_epochs=2",
+        ],
+        "paper": [
+            "feature_dim=128",
+            "multiview_channels=128",
+            "attention_blocks=6",
+            "attention_heads=4",
+            "cost_volume_stride=4",
+            "matching_channels=128",
+            "num_depth_candidates=128",
+            "monocular_preset=vits14",
+            "monocular_input_scale=1.0",
+            "monocular_channels=128",
+            "unet_channels=[128,128,256,256]",
+            "pretrain_epochs=10",
+            "head_epochs=10",
+            "joint_epochs=20",
+            "joint_lr=2e-6",
+        ],
+    }
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, msg: str) -> None:
+            if not ok:
+                raise ValueError(f"Splat2BEVConfig: {msg}")
+
+        need(self.feature_dim >= 1, f"feature_dim must be >= 1, got {self.feature_dim}")
+        need(
+            self.gaussian_stride in (1, 2, 4),
+            f"gaussian_stride must be 1, 2 or 4, got {self.gaussian_stride}",
+        )
+        need(
+            self.num_depth_candidates >= 2,
+            f"num_depth_candidates must be >= 2, got {self.num_depth_candidates}",
+        )
+        need(0 < self.near < self.far, f"need 0 < near < far (metres), got near={self.near}, far={self.far}")
+        need(
+            self.cost_volume_stride in (4, 8),
+            f"cost_volume_stride must be 4 or 8, got {self.cost_volume_stride}",
+        )
+        need(
+            self.render_stride in (1, 2, 4, 8),
+            f"render_stride must be 1, 2, 4 or 8, got {self.render_stride}",
+        )
+        need(
+            self.monocular_preset in MONOCULAR_PRESETS,
+            f"monocular_preset must be one of {MONOCULAR_PRESETS}, got {self.monocular_preset!r}",
+        )
+        need(
+            self.teacher_preset in MONOCULAR_PRESETS,
+            f"teacher_preset must be one of {MONOCULAR_PRESETS}, got {self.teacher_preset!r}",
+        )
+        need(
+            self.reconstruction in RECONSTRUCTION_MODES,
+            f"reconstruction must be one of {RECONSTRUCTION_MODES}, got {self.reconstruction!r}",
+        )
+        need(
+            self.multiview_channels % self.attention_heads == 0,
+            f"multiview_channels ({self.multiview_channels}) must be divisible by attention_heads "
+            f"({self.attention_heads})",
+        )
+        need(
+            self.attention_window >= 1 and self.cross_view_pool >= 1,
+            "attention_window and cross_view_pool must be >= 1",
+        )
+        need(
+            0 < self.monocular_input_scale <= 2,
+            f"monocular_input_scale must be in (0, 2], got {self.monocular_input_scale}",
+        )
+        need(
+            len(self.unet_channels) >= 1 and min(self.unet_channels) >= 1,
+            f"unet_channels must list positive channel counts, got {list(self.unet_channels)}",
+        )
+        need(
+            0 < self.scale_min < self.scale_max,
+            f"need 0 < scale_min < scale_max, got {self.scale_min}, {self.scale_max}",
+        )
+        for name in ("pretrain_epochs", "head_epochs", "joint_epochs"):
+            need(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("loss_render", "loss_depth_l1", "loss_depth_silog", "loss_feat"):
+            need(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
+        self.monocular_layers = [int(v) for v in self.monocular_layers]
+        self.unet_channels = [int(v) for v in self.unet_channels]

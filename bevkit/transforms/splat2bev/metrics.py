@@ -1,0 +1,93 @@
+"""Reconstruction quality: PSNR of re-rendered views, depth AbsRel and delta < 1.25.
+
+Every metric is computed per view (one camera image) and averaged over views, the usual
+practice of novel-view synthesis (PSNR) and monocular depth (AbsRel, delta) evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = ["psnr", "depth_abs_rel", "depth_delta_accuracy", "ReconstructionMeter"]
+
+
+def psnr(rendered: Tensor, target: Tensor, max_value: float = 1.0) -> Tensor:
+    """``[V]`` PSNR in dB of each view: ``10 log10(max^2 / MSE)``; ``rendered``, ``target``: ``[V, C, h, w]``.
+
+    The rendered colour is clamped to ``[0, max_value]`` first, as an image would be.
+    """
+    if rendered.shape != target.shape or rendered.dim() != 4:
+        raise ValueError(
+            f"psnr: need two [V, C, h, w] tensors of one shape, got {tuple(rendered.shape)} and "
+            f"{tuple(target.shape)}"
+        )
+    mse = (rendered.clamp(0.0, max_value) - target).square().flatten(1).mean(1)
+    return 10.0 * torch.log10(max_value**2 / mse.clamp_min(1e-12))
+
+
+def _valid_pairs(pred: Tensor, ref: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    if not (pred.shape == ref.shape == valid.shape) or pred.dim() != 4:
+        raise ValueError(
+            f"depth metrics: pred, ref and valid must be [V, 1, h, w] of one shape, got "
+            f"{tuple(pred.shape)}, {tuple(ref.shape)}, {tuple(valid.shape)}"
+        )
+    w = (valid.bool() & (ref > 0)).to(pred.dtype)
+    return w, w.flatten(1).sum(1)
+
+
+def depth_abs_rel(pred: Tensor, ref: Tensor, valid: Tensor) -> Tensor:
+    """``[V]`` mean ``|D_hat - D_ref| / D_ref`` over each view's valid pixels (NaN for a view without any)."""
+    w, count = _valid_pairs(pred, ref, valid)
+    rel = (pred - ref).abs() / ref.clamp_min(1e-6) * w
+    out = rel.flatten(1).sum(1) / count.clamp_min(1.0)
+    return torch.where(count > 0, out, torch.full_like(out, float("nan")))
+
+
+def depth_delta_accuracy(pred: Tensor, ref: Tensor, valid: Tensor, threshold: float = 1.25) -> Tensor:
+    """``[V]`` share of valid pixels with ``max(D_hat / D_ref, D_ref / D_hat) < threshold`` (NaN if none)."""
+    w, count = _valid_pairs(pred, ref, valid)
+    p = pred.clamp_min(1e-6)
+    r = ref.clamp_min(1e-6)
+    good = (torch.maximum(p / r, r / p) < threshold).to(pred.dtype) * w
+    out = good.flatten(1).sum(1) / count.clamp_min(1.0)
+    return torch.where(count > 0, out, torch.full_like(out, float("nan")))
+
+
+class ReconstructionMeter:
+    """Accumulates per-view PSNR, AbsRel and delta < 1.25 over a split; :meth:`compute` averages them."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._sums = {"psnr": 0.0, "abs_rel": 0.0, "delta1": 0.0}
+        self._counts = {"psnr": 0, "abs_rel": 0, "delta1": 0}
+
+    @torch.no_grad()
+    def update(
+        self,
+        rendered: Tensor,
+        target: Tensor,
+        depth: Tensor | None = None,
+        ref: Tensor | None = None,
+        valid: Tensor | None = None,
+    ) -> None:
+        """``rendered``, ``target``: ``[V, 3, h, w]``; ``depth``, ``ref``, ``valid``: ``[V, 1, h, w]``."""
+        self._add("psnr", psnr(rendered.float(), target.float()))
+        if ref is not None:
+            self._add("abs_rel", depth_abs_rel(depth.float(), ref.float(), valid))
+            self._add("delta1", depth_delta_accuracy(depth.float(), ref.float(), valid))
+
+    def _add(self, key: str, values: Tensor) -> None:
+        values = values[~torch.isnan(values)]
+        self._sums[key] += float(values.sum())
+        self._counts[key] += int(values.numel())
+
+    def compute(self) -> dict[str, float]:
+        """``{"psnr", "abs_rel", "delta1", "views"}``; a metric without any view is NaN."""
+        out = {k: (self._sums[k] / self._counts[k] if self._counts[k] else math.nan) for k in self._sums}
+        out["views"] = float(self._counts["psnr"])
+        return out

@@ -1,0 +1,266 @@
+"""Splat2BEV (Lu et al.): reconstruct the scene as 3D Gaussians, splat them top-down into BEV features.
+
+Forward pass: the :class:`~.generator.GaussianGenerator` turns the surround images (plus the shared
+backbone's features) into Gaussians in the ego frame; :func:`~.bev_splat.ortho_bev_splat` rasterises
+their features (plus alpha, optionally height and colour) through the orthographic BEV camera;
+the result goes to the shared BEV encoder and heads.
+
+Pre-training: the same Gaussians are rendered back into the input views and compared with the
+images (``L_render``), the reference depth (``L_depth``: L1 + SILog) and, when a teacher is
+given, the frozen DINO features (``L_feat``). The weighted terms are returned in
+``TransformOutput.losses`` under ``recon/...``.
+
+When the losses are computed (``transform.reconstruction``):
+
+* ``"auto"`` (default): when grad is enabled and ``view_transform.reconstruction_head`` trains,
+  which :meth:`Splat2BEVTransform.stages` makes true in ``pretrain`` only. The ``head`` and
+  ``joint`` stages (objective ``bev``) and evaluation skip the re-rendering.
+* ``"always"``: whenever grad is enabled; ``"never"``: not at all.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import Tensor, nn
+
+from bevkit.geometry import BEVGrid
+from bevkit.losses.reconstruction import ReconstructionLossWeights, reconstruction_losses
+
+from ..base import Stage, TransformInputs, TransformOutput, ViewTransform
+from .bev_splat import bev_channel_names, ortho_bev_splat
+from .config import Splat2BEVConfig
+from .gaussians import Gaussians
+from .generator import GaussianGenerator
+from .monocular import patch_features_at_pixels
+from .rerender import ViewRenders, reference_depth, reference_views, render_input_views
+from .teacher import DINOTeacher, resolve_teacher
+
+__all__ = ["Splat2BEVTransform", "Splat2BEVWarning", "ReconstructionHead"]
+
+
+class Splat2BEVWarning(UserWarning):
+    """Something that changes what a Splat2BEV run means (distillation off, no reference depth)."""
+
+
+class ReconstructionHead(nn.Module):
+    """What only the reconstruction losses use: the background colour of the re-rendered views and
+    the 1 x 1 decoder from the ``C`` Gaussian features to the teacher's ``E`` channels.
+
+    The decoder is there only with a teacher (``teacher_channels > 0``). Its existence is also what
+    tells ``reconstruction="auto"`` that pre-training is running (it trains in ``pretrain`` only).
+    """
+
+    def __init__(self, feature_dim: int, teacher_channels: int = 0):
+        super().__init__()
+        self.background_logit = nn.Parameter(torch.zeros(3))  # sigmoid(0) = mid grey
+        self.decoder = nn.Conv2d(feature_dim, teacher_channels, 1) if teacher_channels else None
+
+    @property
+    def background(self) -> Tensor:
+        return torch.sigmoid(self.background_logit)
+
+    def decode(self, features: Tensor) -> Tensor:
+        """``[V, C, h, w]`` rendered features -> ``[V, E, h, w]`` in the teacher's space."""
+        if self.decoder is None:
+            raise RuntimeError("ReconstructionHead has no feature decoder: distillation is off")
+        return self.decoder(features)
+
+
+class Splat2BEVTransform(ViewTransform):
+    """Splat2BEV: Gaussians from the images, rasterised top-down into BEV features.
+
+    Built as ``Splat2BEVTransform(config, in_channels=C_backbone, grid=grid)``. Input
+    :class:`TransformInputs` with ``images [B, N, 3, H, W]`` (needed), ``features [B, N, C, h, w]``
+    (fed to the generator's U-Net when ``use_backbone_features``), and ``depth``/``depth_valid``
+    ``[B, N, 1, H, W]`` for the depth losses. Output ``bev [B, C + extras, X, Y]`` (bev).
+
+    Children: ``generator`` (``multiview``, ``monocular``, ``unet``, ``heads``) and
+    ``reconstruction_head``. The DINO teacher is not a child: it is frozen and never checkpointed.
+    """
+
+    name = "splat2bev"
+    description = "Splat2BEV: 3D Gaussians from the images, rasterised top-down into BEV features"
+    # No public URL was available to us; the title identifies the paper.
+    paper_url = (
+        "Lu et al., Reconstruction Matters: Learning Geometry-Aligned BEV Representation through "
+        "3D Gaussian Splatting"
+    )
+    Config = Splat2BEVConfig
+    needs_images = True
+
+    def __init__(self, config=None, *, in_channels: int, grid: BEVGrid) -> None:
+        super().__init__(config, in_channels=in_channels, grid=grid)
+        c: Splat2BEVConfig = self.config
+        self.generator = GaussianGenerator(c, backbone_channels=in_channels if c.use_backbone_features else 0)
+        self.teacher: DINOTeacher | None
+        self.teacher, self.distillation = resolve_teacher(
+            c.distill, c.teacher_weights, c.teacher_preset, c.teacher_cache_dir
+        )
+        self.reconstruction_head = ReconstructionHead(
+            c.feature_dim, self.teacher.channels if self.teacher else 0
+        )
+        self.loss_weights = ReconstructionLossWeights(
+            c.loss_render, c.loss_depth_l1, c.loss_depth_silog, c.loss_feat
+        )
+        self.bev_channels = bev_channel_names(
+            c.feature_dim,
+            opacity=c.bev_opacity_channel,
+            height=c.bev_height_channel,
+            colour=c.bev_colour_channel,
+        )
+        self.out_channels = len(self.bev_channels)
+        self._warned_no_depth = False
+        if c.distill and self.teacher is None:
+            warnings.warn(
+                f"Splat2BEV: feature distillation is {self.distillation}", Splat2BEVWarning, stacklevel=2
+            )
+
+    # ------------------------------------------------------------------ schedule
+    def stages(self) -> list[Stage]:
+        """``pretrain`` (generator on the reconstruction losses), ``head`` (BEV encoder + heads on
+        L_BEV, generator frozen), ``joint`` (everything on L_BEV)."""
+        c: Splat2BEVConfig = self.config
+        generator = (
+            ("backbone", "view_transform.generator")
+            if c.use_backbone_features
+            else ("view_transform.generator",)
+        )
+        mono = "view_transform.generator.monocular"
+        return [
+            Stage(
+                "pretrain",
+                trainable=(*generator, "view_transform.reconstruction_head"),
+                lr={mono: c.monocular_lr, "default": c.pretrain_lr},
+                epochs=c.pretrain_epochs,
+                objective="transform",
+            ),
+            Stage(
+                "head",
+                trainable=("bev_encoder", "heads"),
+                lr={"default": c.head_lr},
+                epochs=c.head_epochs,
+                objective="bev",
+            ),
+            Stage(
+                "joint",
+                trainable=(*generator, "bev_encoder", "heads"),
+                lr={mono: c.monocular_lr, "default": c.joint_lr},
+                epochs=c.joint_epochs,
+                objective="bev",
+            ),
+        ]
+
+    def run_notes(self) -> dict[str, str]:
+        """What a results file must record about this run: distillation, teacher and weights."""
+        c: Splat2BEVConfig = self.config
+        notes = {
+            "distillation": self.distillation,
+            "monocular_weights": (
+                f"{c.monocular_weights} ({self.generator.monocular.weights_layout})"
+                if c.monocular_weights
+                else "none: random initialisation"
+            ),
+            "bev_camera_height_m": f"{c.bev_camera_height:g}",
+        }
+        if self.teacher is not None:
+            notes["teacher_sha256"] = self.teacher.weights_sha256
+        return notes
+
+    # ------------------------------------------------------------------ forward
+    def wants_reconstruction(self) -> bool:
+        """Whether this forward pass computes the reconstruction losses (see the module docstring)."""
+        mode = self.config.reconstruction
+        if mode == "never" or not torch.is_grad_enabled():
+            return False
+        if mode == "always":
+            return True
+        return any(p.requires_grad for p in self.reconstruction_head.parameters())
+
+    def generate(self, inputs: TransformInputs) -> tuple[Gaussians, dict[str, Tensor]]:
+        """The Gaussians of a batch (ego frame) and the generator's diagnostics."""
+        self.check_inputs(inputs)
+        c: Splat2BEVConfig = self.config
+        return self.generator(
+            inputs.images, inputs.image_cameras, inputs.features if c.use_backbone_features else None
+        )
+
+    def splat_bev(self, gaussians: Gaussians) -> Tensor:
+        """``[B, out_channels, X, Y]`` (bev): the orthographic splat."""
+        c: Splat2BEVConfig = self.config
+        return ortho_bev_splat(
+            gaussians,
+            self.grid,
+            c.bev_camera_height,
+            opacity=c.bev_opacity_channel,
+            height=c.bev_height_channel,
+            colour=c.bev_colour_channel,
+            backend=c.render_backend,
+        )
+
+    def forward(self, inputs: TransformInputs) -> TransformOutput:
+        gaussians, diag = self.generate(inputs)
+        bev = self.splat_bev(gaussians)
+        aux = {"gaussian_depth": gaussians.depth, "seen": diag["seen"]}
+        losses: dict[str, Tensor] = {}
+        if self.wants_reconstruction():
+            renders = self.render_views(gaussians, inputs)
+            losses = self.reconstruction_losses(renders, inputs)
+        return TransformOutput(bev=bev, aux=aux, losses=losses)
+
+    # ------------------------------------------------------------------ reconstruction
+    def render_views(
+        self, gaussians: Gaussians, inputs: TransformInputs, *, features: bool | None = None
+    ) -> ViewRenders:
+        """Render the Gaussians into the input views at ``1 / render_stride`` (features when distilling)."""
+        c: Splat2BEVConfig = self.config
+        want_features = self.teacher is not None if features is None else features
+        return render_input_views(
+            gaussians,
+            inputs.image_cameras,
+            c.render_stride,
+            background=self.reconstruction_head.background,
+            features=want_features,
+            backend=c.render_backend,
+        )
+
+    def teacher_targets(self, images: Tensor, out_hw: tuple[int, int]) -> Tensor:
+        """``[B, N, 3, H, W]`` -> ``[B * N, E, h, w]`` teacher features at the render pixels (cached)."""
+        if self.teacher is None:
+            raise RuntimeError(f"no teacher: distillation is {self.distillation}")
+        flat = images.flatten(0, 1)
+        feats = self.teacher.features(flat)
+        H, W = flat.shape[-2:]
+        scale = self.teacher.input_scale
+        size = (max(14, round(H * scale)), max(14, round(W * scale))) if scale != 1.0 else (H, W)
+        return patch_features_at_pixels(feats, DINOTeacher.patch, size, out_hw)
+
+    def reconstruction_losses(self, renders: ViewRenders, inputs: TransformInputs) -> dict[str, Tensor]:
+        """The weighted ``recon/render``, ``recon/depth_l1``, ``recon/depth_silog``, ``recon/feat`` terms."""
+        c: Splat2BEVConfig = self.config
+        target = reference_views(inputs.images, c.render_stride)
+        ref = valid = None
+        if inputs.depth is not None:
+            if inputs.depth_valid is None:
+                raise ValueError("TransformInputs.depth is given without depth_valid; give both")
+            ref, valid = reference_depth(inputs.depth, inputs.depth_valid, c.render_stride, c.depth_min_valid)
+        elif not self._warned_no_depth:
+            self._warned_no_depth = True
+            warnings.warn(
+                "Splat2BEV pre-training got no reference depth, so L_depth is off; set "
+                "data.depth_source=exact (synthetic world), lidar or dir:<path>",
+                Splat2BEVWarning,
+                stacklevel=3,
+            )
+        teacher = student = None
+        if self.teacher is not None:
+            teacher = self.teacher_targets(inputs.images, tuple(renders.colour.shape[-2:]))
+            student = self.reconstruction_head.decode(renders.features)
+        terms = reconstruction_losses(
+            renders.colour, target, renders.depth, ref, valid, student, teacher, self.loss_weights
+        )
+        return {f"recon/{k}": v for k, v in terms.items()}
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, distillation={self.distillation!r}"

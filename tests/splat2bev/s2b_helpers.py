@@ -1,0 +1,55 @@
+"""Helpers of the Splat2BEV tests: a level six-camera ring and a ground-plane depth, from first principles."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from bevkit.geometry import Cameras, pixel_centers
+
+# (yaw in degrees counter-clockwise from ego forward, horizontal field of view), in nuScenes' camera order.
+RING = ((0.0, 70.0), (-55.0, 70.0), (-110.0, 70.0), (180.0, 110.0), (110.0, 70.0), (55.0, 70.0))
+
+
+def ring_cameras(
+    batch: int = 1,
+    image_hw: tuple[int, int] = (224, 480),
+    cameras: tuple[int, ...] = tuple(range(6)),
+    height: float = 1.5,
+    dtype=torch.float32,
+) -> Cameras:
+    """Level cameras at ``height`` m, 1 m out from the ego origin along their yaw, OpenCV axes."""
+    H, W = image_hw
+    N = len(cameras)
+    K = torch.zeros(batch, N, 3, 3, dtype=dtype)
+    T = torch.zeros(batch, N, 4, 4, dtype=dtype)
+    for n, idx in enumerate(cameras):
+        yaw_deg, fov = RING[idx]
+        yaw = math.radians(yaw_deg)
+        f = (W / 2) / math.tan(math.radians(fov / 2))
+        K[:, n] = torch.tensor([[f, 0.0, W / 2], [0.0, f, 0.45 * H], [0.0, 0.0, 1.0]], dtype=dtype)
+        forward = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0], dtype=dtype)
+        right = torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0], dtype=dtype)
+        T[:, n, :3, 0], T[:, n, :3, 1], T[:, n, :3, 2] = (
+            right,
+            torch.tensor([0.0, 0.0, -1.0], dtype=dtype),
+            forward,
+        )
+        T[:, n, :3, 3] = torch.tensor([math.cos(yaw), math.sin(yaw), height], dtype=dtype)
+        T[:, n, 3, 3] = 1.0
+    return Cameras(intrinsics=K, cam_to_ego=T, image_hw=image_hw)
+
+
+def ground_depth(cameras: Cameras, max_depth: float = 60.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """z-depth of the ground plane ego z = 0 in every pixel, ``[B, N, 1, H, W]``, and where it is valid."""
+    H, W = cameras.image_hw
+    uv = pixel_centers(H, W)
+    rays = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)
+    rays_cam = torch.einsum("bnij,hwj->bnhwi", torch.linalg.inv(cameras.intrinsics), rays)
+    rays_ego = torch.einsum("bnij,bnhwj->bnhwi", cameras.cam_to_ego[..., :3, :3], rays_cam)
+    z0 = cameras.cam_to_ego[..., 2, 3][..., None, None]
+    depth = -z0 / rays_ego[..., 2].clamp_max(-1e-6)  # rays_cam has z = 1, so this is the z-depth
+    valid = (rays_ego[..., 2] < -1e-3) & (depth < max_depth)
+    depth = torch.where(valid, depth, torch.zeros_like(depth))
+    return depth.unsqueeze(2), valid.unsqueeze(2)
