@@ -195,11 +195,14 @@ class _SparseLift(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features: Tensor, lift: BilinearLift) -> Tensor:
         ctx.lift = lift
-        return lift.matrix @ features
+        with torch.autocast(features.device.type, enabled=False):  # sparse products stay in fp32
+            return lift.matrix @ features
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        return ctx.lift.transposed() @ grad_out.contiguous(), None
+        matrix_t = ctx.lift.transposed()
+        with torch.autocast(grad_out.device.type, enabled=False):
+            return matrix_t @ grad_out.to(matrix_t.dtype).contiguous(), None
 
 
 def lift_voxels(

@@ -1,0 +1,311 @@
+"""View-transform benchmarks on CPU (2 threads), nuScenes' real camera rig at 224x480 (and 448x800).
+
+Run: .venv/bin/pytest benchmarks/test_bench_transforms.py --benchmark-enable -q
+
+* LSS lift-splat (geometry + lift + pooling, backbone excluded; 6 cameras, D = 41, C = 64,
+  200 x 200): bevkit's fused ``voxel_pool`` against a straightforward re-implementation of the
+  original "cumsum trick" (sort by cell rank, cumsum, keep boundaries, custom backward).
+* Simple-BEV lifting (200 x 8 x 200 voxels, C = 128 at stride 8, 6 cameras, masked mean, Z into
+  channels): bevkit's sparse operator against the straightforward ``grid_sample`` of every voxel
+  in every camera.
+* Every registered transform (plugins included) behind the same backbone: forward latency and
+  peak memory at 224x480, batch 1; and the training-step time of the whole BEVModel.
+
+Peak memory is the rise of the process's peak resident set (Linux ``VmHWM``, reset through
+``/proc/self/clear_refs``) over its resident set before the call; it is stored in each
+benchmark's ``extra_info["peak_rss_mb"]``.
+"""
+
+from __future__ import annotations
+
+import gc
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from bevkit.data.batch import Batch, TaskTargets
+from bevkit.data.synthetic.rig import CAMERA_CHANNELS, camera_intrinsics, camera_to_ego
+from bevkit.geometry import BEVGrid, Cameras, crop_affine, resize_affine
+from bevkit.losses.bev import bev_loss
+from bevkit.transforms import TransformInputs, available_transforms, build_bev_model
+from bevkit.transforms.lss import depth_bins, voxel_pool
+from bevkit.transforms.registry import _module_findable
+from bevkit.transforms.simplebev import lift_voxels, voxel_centers
+
+GRID = BEVGrid()  # 200 x 200 cells of 0.5 m, z in [-5, 3] m
+LSS_SIZES = {"224x480": ((224, 480), (14, 30)), "448x800": ((448, 800), (28, 50))}  # LSS's stride 16
+
+
+@pytest.fixture(autouse=True)
+def two_threads():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(previous)
+
+
+# ----------------------------------------------------------------------------- helpers
+def nuscenes_rig(height: int, width: int) -> Cameras:
+    """nuScenes' six calibrated cameras, resized to ``width`` and cropped at the top to ``height``."""
+    scale = width / 1600
+    A = crop_affine(0.0, 900 * scale - height) @ resize_affine(scale)
+    K = np.stack([A @ camera_intrinsics(ch, 1600, 900) for ch in CAMERA_CHANNELS])
+    T = np.stack([camera_to_ego(ch) for ch in CAMERA_CHANNELS])
+    return Cameras(
+        torch.tensor(K, dtype=torch.float32)[None],
+        torch.tensor(T, dtype=torch.float32)[None],
+        (height, width),
+    )
+
+
+def _status_mb(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def peak_rss_mb(fn) -> float:
+    """Peak resident memory in MB that ``fn()`` adds to the process (Linux only)."""
+    gc.collect()
+    before = _status_mb("VmRSS")
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset VmHWM to the current RSS
+    fn()
+    return _status_mb("VmHWM") - before
+
+
+def registered_names() -> list[str]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [i.name for i in available_transforms() if _module_findable(i.target.split(":")[0])]
+
+
+# --------------------------------------------------------------- the original cumsum trick
+class _CumsumPool(torch.autograd.Function):
+    """Sum rows of equal (sorted) rank by a cumsum and the differences at rank boundaries."""
+
+    @staticmethod
+    def forward(ctx, x, ranks):
+        x = x.cumsum(0)
+        last = torch.ones(x.shape[0], device=x.device, dtype=torch.bool)
+        last[:-1] = ranks[1:] != ranks[:-1]  # the last row of each rank run
+        x = x[last]
+        x = torch.cat([x[:1], x[1:] - x[:-1]])
+        group = torch.cumsum(last, 0) - last.long()  # the run index of every input row
+        ctx.save_for_backward(group)
+        return x, last
+
+    @staticmethod
+    def backward(ctx, grad_x, grad_last):
+        (group,) = ctx.saved_tensors
+        return grad_x[group], None
+
+
+def cumsum_trick_lift_splat(depth, context, cameras: Cameras, depths, grid: BEVGrid, z_bounds=(-10.0, 10.0)):
+    """The original LSS recipe: geometry per forward, the lifted outer product, sort + cumsum pooling.
+
+    ``depth [B, N, D, h, w]``, ``context [B, N, C, h, w]`` -> ``[B, C, X, Y]`` (one z cell).
+    """
+    B, N, D, h, w = depth.shape
+    C = context.shape[2]
+    X, Y = grid.shape
+    # geometry: (u d, v d, d) of every frustum point, then R K^-1 and t
+    v = (torch.arange(h, dtype=torch.float32) + 0.5).view(1, h, 1).expand(D, h, w)
+    u = (torch.arange(w, dtype=torch.float32) + 0.5).view(1, 1, w).expand(D, h, w)
+    d = depths.view(D, 1, 1).expand(D, h, w)
+    frustum = torch.stack([u * d, v * d, d], dim=-1)  # [D, h, w, 3]
+    combine = cameras.cam_to_ego[..., :3, :3] @ torch.linalg.inv(cameras.intrinsics)  # [B, N, 3, 3]
+    geom = (
+        torch.einsum("bnij,dhwj->bndhwi", combine, frustum) + cameras.cam_to_ego[..., None, None, None, :3, 3]
+    )
+    # lift: the full [B, N, D, h, w, C] outer product
+    x = (depth.unsqueeze(-1) * context.permute(0, 1, 3, 4, 2).unsqueeze(2)).reshape(-1, C)
+    # cell indices, filter, rank
+    row = ((grid.x_bounds[1] - geom[..., 0]) / grid.resolution).floor().long().reshape(-1)
+    col = ((grid.y_bounds[1] - geom[..., 1]) / grid.resolution).floor().long().reshape(-1)
+    z = geom[..., 2].reshape(-1)
+    batch = torch.arange(B).view(B, 1).expand(B, N * D * h * w).reshape(-1)
+    kept = (row >= 0) & (row < X) & (col >= 0) & (col < Y) & (z >= z_bounds[0]) & (z < z_bounds[1])
+    x, row, col, batch = x[kept], row[kept], col[kept], batch[kept]
+    ranks = (batch * X + row) * Y + col
+    order = ranks.argsort()
+    x, ranks, row, col, batch = x[order], ranks[order], row[order], col[order], batch[order]
+    x, last = _CumsumPool.apply(x, ranks)
+    final = torch.zeros(B, C, X, Y, dtype=x.dtype)
+    final[batch[last], :, row[last], col[last]] = x
+    return final
+
+
+def grid_sample_lifting(features, cameras: Cameras, grid: BEVGrid, z_levels=8):
+    """Straightforward Simple-BEV lifting: grid_sample every voxel in every camera, masks, mean."""
+    B, N, C, h, w = features.shape
+    X, Y = grid.shape
+    points = voxel_centers(grid, z_levels, grid.z_bounds).view(1, 1, -1, 3)
+    uv, depth = cameras.project(points)  # [B, N, V, 2], [B, N, V]
+    norm = torch.stack([uv[..., 0] / w * 2 - 1, uv[..., 1] / h * 2 - 1], dim=-1)
+    sampled = torch.nn.functional.grid_sample(
+        features.flatten(0, 1), norm.flatten(0, 1).unsqueeze(1), padding_mode="border", align_corners=False
+    )  # [B*N, C, 1, V]
+    valid = (
+        ((depth > 0.1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w) & (uv[..., 1] >= 0) & (uv[..., 1] <= h))
+        .unsqueeze(2)
+        .float()
+    )
+    mean = (sampled.view(B, N, C, -1) * valid).sum(1) / valid.sum(1).clamp_min(1)  # [B, C, V]
+    return mean.view(B, C, X, Y, z_levels).permute(0, 4, 1, 2, 3).reshape(B, z_levels * C, X, Y)
+
+
+# ------------------------------------------------------------------------- LSS pooling
+def _lss_inputs(size: str):
+    (H, W), (h, w) = LSS_SIZES[size]
+    torch.manual_seed(0)
+    depths = depth_bins((4.0, 45.0, 1.0))
+    depth = torch.rand(1, 6, depths.numel(), h, w).softmax(dim=2).requires_grad_()
+    context = torch.randn(1, 6, 64, h, w, requires_grad=True)
+    return depth, context, nuscenes_rig(H, W).scaled(16), depths
+
+
+LSS_IMPLS = {
+    "bevkit": lambda d, c, cams, depths: voxel_pool(d, c, cams, depths, GRID),
+    "cumsum": lambda d, c, cams, depths: cumsum_trick_lift_splat(d, c, cams, depths, GRID),
+}
+
+
+@pytest.mark.parametrize("mode", ["forward", "forward_backward"])
+@pytest.mark.parametrize("size", list(LSS_SIZES))
+@pytest.mark.parametrize("impl", list(LSS_IMPLS))
+def test_bench_lss_lift_splat(benchmark, impl, size, mode):
+    depth, context, cams, depths = _lss_inputs(size)
+    fn = LSS_IMPLS[impl]
+    grad = torch.randn(1, 64, *GRID.shape)
+
+    def run():
+        bev = fn(depth, context, cams, depths)
+        if mode == "forward_backward":
+            bev.backward(grad)
+            depth.grad = context.grad = None
+        return bev
+
+    bev = benchmark.pedantic(run, rounds=7, warmup_rounds=2)
+    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(run), 1)
+    reference = LSS_IMPLS["bevkit" if impl == "cumsum" else "cumsum"](depth, context, cams, depths)
+    assert bev.shape == (1, 64, 200, 200)
+    # Both pool the same points; float rounding may put a point lying on a cell border in the neighbour.
+    moved = ((bev - reference).abs() > 1e-3).float().mean().item()
+    assert moved < 1e-3, f"{moved:.2%} of the BEV features differ between the two poolings"
+    torch.testing.assert_close(bev.sum(), reference.sum(), rtol=1e-3, atol=1e-2)
+
+
+# -------------------------------------------------------------------- Simple-BEV lifting
+SIMPLEBEV_IMPLS = {
+    "bevkit": lambda f, cams: lift_voxels(f, cams, GRID, 8)[0],
+    "grid_sample": lambda f, cams: grid_sample_lifting(f, cams, GRID, 8),
+}
+
+
+@pytest.mark.parametrize("mode", ["forward", "forward_backward"])
+@pytest.mark.parametrize("impl", list(SIMPLEBEV_IMPLS))
+def test_bench_simplebev_lifting(benchmark, impl, mode):
+    torch.manual_seed(0)
+    features = torch.randn(1, 6, 128, 28, 60, requires_grad=True)  # 224x480 at stride 8
+    cams = nuscenes_rig(224, 480).scaled(8)
+    fn = SIMPLEBEV_IMPLS[impl]
+
+    def run():
+        bev = fn(features, cams)
+        if mode == "forward_backward":
+            bev.backward(torch.ones_like(bev))
+            features.grad = None
+        return bev
+
+    bev = benchmark.pedantic(run, rounds=3 if impl == "bevkit" else 2, warmup_rounds=1)
+    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(run), 1)
+    assert bev.shape == (1, 8 * 128, 200, 200)
+
+
+# ---------------------------------------------------------------- whole transforms, 224x480
+def _model(name: str):
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return build_bev_model(name, None, backbone="tiny", tasks=("vehicle",), grid=GRID)
+
+
+def _batch(B: int = 1) -> Batch:
+    torch.manual_seed(0)
+    cams = nuscenes_rig(224, 480)
+    X, Y = GRID.shape
+    seg = torch.zeros(B, 1, X, Y)
+    seg[:, :, 80:90, 95:99] = 1.0
+    targets = {
+        "vehicle": TaskTargets(
+            seg=seg,
+            visibility=(seg[:, 0] * 4).to(torch.uint8),
+            center=seg * 0.5,
+            offset=torch.zeros(B, 2, X, Y),
+            valid=torch.ones(B, 1, X, Y, dtype=torch.bool),
+        )
+    }
+    depth = 5.0 + 40.0 * torch.rand(B, 6, 1, 224, 480)
+    return Batch(
+        images=torch.rand(B, 6, 3, 224, 480),
+        cameras=cams,
+        ego_pose=torch.eye(4)[None],
+        targets=targets,
+        depth=depth,
+        depth_valid=torch.ones_like(depth, dtype=torch.bool),
+    )
+
+
+@pytest.mark.parametrize("name", registered_names())
+def test_bench_transform_forward(benchmark, name):
+    """The view transform alone, inference, on the tiny backbone's features (6 x 64 x 28 x 60)."""
+    model = _model(name).eval()
+    batch = _batch()
+    with torch.no_grad():
+        features = model.backbone(batch.images.flatten(0, 1)).unflatten(0, (1, 6))
+    inputs = TransformInputs(
+        features=features,
+        cameras=batch.cameras.scaled(model.backbone.stride),
+        image_cameras=batch.cameras,
+        grid=GRID,
+        images=batch.images if model.view_transform.needs_images else None,
+        depth=batch.depth,
+        depth_valid=batch.depth_valid,
+    )
+
+    def run():
+        with torch.no_grad():
+            return model.view_transform(inputs)
+
+    out = benchmark.pedantic(run, rounds=3, warmup_rounds=1)
+    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(run), 1)
+    assert out.bev.shape == (1, model.view_transform.out_channels, 200, 200)
+
+
+@pytest.mark.parametrize("name", registered_names())
+def test_bench_train_step(benchmark, name):
+    """One training step of the whole BEVModel (tiny backbone, BEV encoder width 64): forward, L_BEV
+    (+ the transform's own losses), backward, AdamW."""
+    model = _model(name).train()
+    batch = _batch()
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    stage_objective = model.view_transform.stages()[-1].objective  # the last (joint) stage's loss
+
+    def step():
+        optimizer.zero_grad(set_to_none=True)
+        out = model(batch)
+        loss = bev_loss(out.preds, batch.targets)[0] if "bev" in stage_objective else 0.0
+        if "transform" in stage_objective and out.transform.losses:
+            loss = loss + sum(out.transform.losses.values())
+        loss.backward()
+        optimizer.step()
+        return loss
+
+    loss = benchmark.pedantic(step, rounds=3, warmup_rounds=1)
+    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(step), 1)
+    assert torch.isfinite(loss)
