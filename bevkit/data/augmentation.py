@@ -148,7 +148,9 @@ def load_image(path, transform: ImageTransform) -> Image.Image:
         drafted = img.draft("RGB", (rw, rh)) if img.format == "JPEG" else None
         # draft() reports where the full source extent lies in the reduced decode.
         src_box = drafted[1] if drafted is not None else (0, 0, img.width, img.height)
-        img = img.convert("RGB")
+        img.load()
+        if img.mode != "RGB":
+            img = img.convert("RGB")
         to_decoded = ((src_box[2] - src_box[0]) / rw, (src_box[3] - src_box[1]) / rh)
         oh, ow = transform.out_hw
         if transform.rotation_deg == 0.0 and transform.crop_inside():

@@ -359,7 +359,8 @@ class NuScenesBEVDataset(torch.utils.data.Dataset):
                 depth[i] = project_points_to_depth(points, intrinsics[i], cam_to_ego[i], (out_h, out_w))
 
         item = {
-            "images": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
+            # uint8 transpose first: the float conversion then runs on contiguous memory
+            "images": torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float().div_(255),
             "intrinsics": torch.from_numpy(intrinsics).float(),
             "cam_to_ego": torch.from_numpy(cam_to_ego).float(),
             "ego_pose": torch.from_numpy(ego_to_global),
