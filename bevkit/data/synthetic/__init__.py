@@ -16,6 +16,7 @@ from .world import (
     WorldConfig,
     build_scene,
     generate_world,
+    read_world_config,
     visibility_token,
 )
 
@@ -33,6 +34,7 @@ __all__ = [
     "exact_depth_path",
     "generate_world",
     "load_exact_depth",
+    "read_world_config",
     "read_world_marker",
     "visibility_token",
     "world_is_current",

@@ -111,10 +111,12 @@ class SceneObject:
     attribute: str | None = None
     instance_token: str = ""
     bounds: np.ndarray = field(default=None, repr=False)
+    local_corners: np.ndarray = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         b = np.stack([p.local_bounds() for p in self.parts])
         self.bounds = np.array([b[:, 0].min(0), b[:, 1].max(0)])
+        self.local_corners = _box_corners(np.concatenate([self.bounds[None], b]))
 
     @property
     def annotated(self) -> bool:
@@ -144,6 +146,13 @@ class SceneObject:
             self.attribute,
             self.instance_token,
         )
+
+
+def _box_corners(bounds: np.ndarray) -> np.ndarray:
+    """``[M, 8, 3]`` corners of axis-aligned boxes ``bounds [M, 2, 3]`` (min, max)."""
+    lo, hi = bounds[:, 0], bounds[:, 1]
+    sel = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]])
+    return np.where(sel[None].astype(bool), hi[:, None, :], lo[:, None, :])
 
 
 # Mean annotation sizes (w, l, h) in metres, close to nuScenes' per-category means.

@@ -34,6 +34,7 @@ class PlacedObject:
         corners: ``[8, 3]`` global corners of a box that bounds every part.
         parts: per part ``(shape, params)``; box ``(cx, cy, cz, cos_yaw, sin_yaw, hx, hy, hz)``,
             cylinder ``(cx, cy, radius, z0, z1)``, sphere ``(cx, cy, cz, radius)``.
+        part_corners: ``[K, 8, 3]`` global corners of a box around each part.
         source: the object.
         pose: ``(x, y, yaw)``.
     """
@@ -43,6 +44,7 @@ class PlacedObject:
     parts: list[tuple[int, tuple]]
     source: SceneObject
     pose: tuple[float, float, float]
+    part_corners: np.ndarray
 
 
 def place_object(ob: SceneObject, index: int, t: float) -> PlacedObject:
@@ -60,12 +62,12 @@ def place_object(ob: SceneObject, index: int, t: float) -> PlacedObject:
             parts.append((CYLINDER, (gx, gy, r, z0, z1)))
         else:
             parts.append((SPHERE, (gx, gy, pz, p.dims[0])))
-    lo, hi = ob.bounds
-    cx = np.array([lo[0], hi[0], hi[0], lo[0], lo[0], hi[0], hi[0], lo[0]])
-    cy = np.array([lo[1], lo[1], hi[1], hi[1], lo[1], lo[1], hi[1], hi[1]])
-    cz = np.array([lo[2]] * 4 + [hi[2]] * 4)
-    corners = np.stack([x + c * cx - s * cy, y + s * cx + c * cy, cz], axis=1)
-    return PlacedObject(index, corners, parts, ob, (x, y, yaw))
+    lc = ob.local_corners  # [1 + K, 8, 3]: the object's bounds, then each part's
+    corners = np.empty_like(lc)
+    corners[..., 0] = x + c * lc[..., 0] - s * lc[..., 1]
+    corners[..., 1] = y + s * lc[..., 0] + c * lc[..., 1]
+    corners[..., 2] = lc[..., 2]
+    return PlacedObject(index, corners[0], parts, ob, (x, y, yaw), corners[1:])
 
 
 class RayGrid:
@@ -82,11 +84,21 @@ class RayGrid:
         self.dz = np.ascontiguousarray(d[..., 2])
         self.dxy2 = self.dx * self.dx + self.dy * self.dy
         self.dd = self.dxy2 + self.dz * self.dz
+        with np.errstate(divide="ignore"):
+            self.inv_dz = (1.0 / self.dz).astype(np.float32)
         self.shape = self.dx.shape
 
     def rects(self, corners: np.ndarray) -> list[tuple[slice, slice]]:
         """Grid rectangles holding every ray that can hit the convex hull of ``corners [8, 3]``."""
         raise NotImplementedError
+
+    def rects_many(self, corners: np.ndarray) -> list[list[tuple[slice, slice]]]:
+        """:meth:`rects` of each hull of ``corners [M, 8, 3]``."""
+        return [self.rects(c) for c in corners]
+
+    def nearest_t(self, corners: np.ndarray) -> np.ndarray:
+        """``[M]`` lower bounds of the ray parameter of any hit inside each hull ``corners [M, 8, 3]``."""
+        return np.zeros(len(corners))
 
 
 class CameraRays(RayGrid):
@@ -116,6 +128,35 @@ class CameraRays(RayGrid):
             d[..., k] = rays_cam[..., 0] * R[k, 0] + rays_cam[..., 1] * R[k, 1] + rays_cam[..., 2] * R[k, 2]
         super().__init__(self.cam_to_global[:3, 3], d)
         self.world_to_cam = np.linalg.inv(self.cam_to_global)
+
+    def nearest_t(self, corners):
+        # z-depth is linear, so its minimum over the hull is at a corner.
+        z = corners @ self.world_to_cam[2, :3] + self.world_to_cam[2, 3]
+        return np.maximum(z.min(axis=-1), 0.0)
+
+    def rects_many(self, corners):
+        p = corners @ self.world_to_cam[:3, :3].T + self.world_to_cam[:3, 3]  # [M, 8, 3]
+        z = p[..., 2]
+        front = z > 0.05
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uvw = p @ self.K.T
+            u, v = uvw[..., 0] / z, uvw[..., 1] / z
+        c0 = np.ceil(u.min(-1) - 0.5)
+        c1 = np.floor(u.max(-1) - 0.5) + 1
+        r0 = np.ceil(v.min(-1) - 0.5)
+        r1 = np.floor(v.max(-1) - 0.5) + 1
+        out = []
+        full = [(slice(0, self.height), slice(0, self.width))]
+        for i in range(len(corners)):
+            if not front[i].any():
+                out.append([])
+            elif not front[i].all():
+                out.append(full)  # straddles the camera plane: its image can reach anywhere
+            else:
+                a0, a1 = max(0, int(c0[i])), min(self.width, int(c1[i]))
+                b0, b1 = max(0, int(r0[i])), min(self.height, int(r1[i]))
+                out.append([(slice(b0, b1), slice(a0, a1))] if a1 > a0 and b1 > b0 else [])
+        return out
 
     def rects(self, corners):
         p = corners @ self.world_to_cam[:3, :3].T + self.world_to_cam[:3, 3]
@@ -195,24 +236,25 @@ class LidarRays(RayGrid):
 
 
 # ------------------------------------------------------------------------------- intersections
-def _hit_box(o, dx, dy, dz, params):
+def _hit_box(o, dx, dy, inv_dz, params):
+    """Slab test of a box that is rotated about z only (so the z slab uses the shared ``1 / dz``)."""
     cx, cy, cz, c, s, hx, hy, hz = params
     ox, oy, oz = o[0] - cx, o[1] - cy, o[2] - cz
     lox, loy = c * ox + s * oy, -s * ox + c * oy
-    ldx = c * dx + s * dy
-    ldy = -s * dx + c * dy
     with np.errstate(divide="ignore", invalid="ignore"):
-        ix, iy, iz = 1.0 / ldx, 1.0 / ldy, 1.0 / dz
+        ix = 1.0 / (c * dx + s * dy)
+        iy = 1.0 / (c * dy - s * dx)
         t1, t2 = (-hx - lox) * ix, (hx - lox) * ix
         tn, tf = np.minimum(t1, t2), np.maximum(t1, t2)
         t1, t2 = (-hy - loy) * iy, (hy - loy) * iy
-        tn = np.maximum(tn, np.minimum(t1, t2))
-        tf = np.minimum(tf, np.maximum(t1, t2))
-        t1, t2 = (-hz - oz) * iz, (hz - oz) * iz
-        tn = np.maximum(tn, np.minimum(t1, t2))
-        tf = np.minimum(tf, np.maximum(t1, t2))
-        hit = (tn <= tf) & (tn > _EPS)
-    return np.where(hit, tn, np.inf)
+        np.maximum(tn, np.minimum(t1, t2), out=tn)
+        np.minimum(tf, np.maximum(t1, t2), out=tf)
+        # The z slab: the near and far planes are known from the sign of dz.
+        t1, t2 = (-hz - oz) * inv_dz, (hz - oz) * inv_dz
+        np.maximum(tn, np.minimum(t1, t2), out=tn)
+        np.minimum(tf, np.maximum(t1, t2), out=tf)
+        tn[(tn > tf) | (tn <= _EPS)] = np.inf
+    return tn
 
 
 def _hit_cylinder(o, dx, dy, dz, dxy2, params):
@@ -249,10 +291,10 @@ def _hit_sphere(o, dx, dy, dz, dd, params):
     return np.where((disc >= 0) & (t > _EPS), t, np.inf)
 
 
-def hit_part(shape: int, params: tuple, o, dx, dy, dz, dxy2, dd) -> np.ndarray:
+def hit_part(shape: int, params: tuple, o, dx, dy, dz, dxy2, dd, inv_dz) -> np.ndarray:
     """Ray parameter of the first hit of one part (``inf`` where missed), same shape as ``dx``."""
     if shape == BOX:
-        return _hit_box(o, dx, dy, dz, params)
+        return _hit_box(o, dx, dy, inv_dz, params)
     if shape == CYLINDER:
         return _hit_cylinder(o, dx, dy, dz, dxy2, params)
     return _hit_sphere(o, dx, dy, dz, dd, params)
@@ -278,41 +320,81 @@ class CastResult:
     rects: dict[int, list]
 
 
+def _intersect(a: tuple[slice, slice], b: tuple[slice, slice]):
+    r0, r1 = max(a[0].start, b[0].start), min(a[0].stop, b[0].stop)
+    c0, c1 = max(a[1].start, b[1].start), min(a[1].stop, b[1].stop)
+    if r1 <= r0 or c1 <= c0:
+        return None
+    return slice(r0, r1), slice(c0, c1)
+
+
 def cast_rays(grid: RayGrid, objects: list[PlacedObject], far: float) -> CastResult:
-    """Z-buffer every object against the ground; objects are tested only in their rectangles."""
+    """Z-buffer every object against the ground.
+
+    Each part is tested only on the rays of its own rectangle. Objects go front to back,
+    so an unannotated object whose rectangle is already covered by nearer surfaces is
+    skipped; annotated ones are always cast, for their unoccluded pixel count.
+    """
     o = tuple(float(v) for v in grid.origin)  # Python floats keep the float32 arrays float32
     with np.errstate(divide="ignore", invalid="ignore"):
-        tg = (-o[2] / grid.dz).astype(np.float32)
+        tg = (-o[2] * grid.inv_dz).astype(np.float32)
     ground = (grid.dz < 0) & (tg <= far)
     t = np.where(ground, tg, np.float32(np.inf)).astype(np.float32)
     ids = np.where(ground, GROUND_ID, SKY_ID).astype(np.int32)
     parts = np.zeros(grid.shape, dtype=np.uint8)
     unoccluded: dict[int, int] = {}
     rects: dict[int, list] = {}
-    for ob in objects:
+    if not objects:
+        return CastResult(t, ids, parts, unoccluded, rects)
+    # One projection for the hulls of all objects and all their parts.
+    sizes = [1 + len(ob.parts) for ob in objects]
+    all_corners = np.concatenate([np.concatenate([ob.corners[None], ob.part_corners]) for ob in objects])
+    all_rects = grid.rects_many(all_corners)
+    starts = np.cumsum([0] + sizes[:-1])
+    t_near_all = grid.nearest_t(all_corners[starts])
+    order = np.argsort(t_near_all, kind="stable")
+    for j in order:
+        ob, t_near, first = objects[j], float(t_near_all[j]), int(starts[j])
         count = 0
-        rect_list = grid.rects(ob.corners)
-        for rs, cs in rect_list:
-            dx, dy, dz = grid.dx[rs, cs], grid.dy[rs, cs], grid.dz[rs, cs]
-            dxy2, dd = grid.dxy2[rs, cs], grid.dd[rs, cs]
-            best = None
-            best_part = None
-            for k, (shape, params) in enumerate(ob.parts):
-                tk = hit_part(shape, params, o, dx, dy, dz, dxy2, dd)
-                if best is None:
-                    best = tk
-                    best_part = np.zeros(tk.shape, dtype=np.uint8)
-                else:
-                    closer = tk < best
-                    best = np.where(closer, tk, best)
-                    best_part[closer] = k
-            best = np.where(best <= far, best, np.inf).astype(np.float32)
-            count += int(np.count_nonzero(np.isfinite(best)))
+        rect_list = all_rects[first] if t_near <= far else []
+        rects[ob.index] = rect_list
+        for rect in rect_list:
+            rs, cs = rect
             zb = t[rs, cs]
+            if not ob.source.annotated and float(zb.max()) <= t_near:
+                continue  # hidden behind nearer surfaces everywhere
+            best = np.full(zb.shape, np.inf, dtype=np.float32)
+            best_part = np.zeros(zb.shape, dtype=np.uint8)
+            for k, (shape, params) in enumerate(ob.parts):
+                for prect in all_rects[first + 1 + k]:
+                    sub = _intersect(rect, prect)
+                    if sub is None:
+                        continue
+                    ps, pc = sub
+                    tk = hit_part(
+                        shape,
+                        params,
+                        o,
+                        grid.dx[ps, pc],
+                        grid.dy[ps, pc],
+                        grid.dz[ps, pc],
+                        grid.dxy2[ps, pc],
+                        grid.dd[ps, pc],
+                        grid.inv_dz[ps, pc],
+                    )
+                    local = (
+                        slice(ps.start - rs.start, ps.stop - rs.start),
+                        slice(pc.start - cs.start, pc.stop - cs.start),
+                    )
+                    bview = best[local]
+                    closer = tk < bview
+                    bview[closer] = tk[closer]
+                    best_part[local][closer] = k
+            best[best > far] = np.inf
+            count += int(np.count_nonzero(best < np.inf))
             win = best < zb
             zb[win] = best[win]
             ids[rs, cs][win] = ob.index
             parts[rs, cs][win] = best_part[win]
         unoccluded[ob.index] = count
-        rects[ob.index] = rect_list
     return CastResult(t, ids, parts, unoccluded, rects)

@@ -80,8 +80,8 @@ class Frame:
     shadow_origin: tuple[float, float]
 
 
-_SHADOW_RES_M = 0.1
-_SHADOW_HALF_M = 90.0
+_SHADOW_RES_M = 0.15
+_SHADOW_HALF_M = 75.0
 
 
 @dataclass
@@ -185,7 +185,8 @@ class SceneRenderer:
         self.ground_colors[PAINT_YELLOW] = (0.85, 0.68, 0.2)
         self.tile_m = float(rng.choice([0.5, 0.6, 1.0]))
         self.noise = _periodic_noise(rng)
-        self.grain = rng.standard_normal(1 << 20).astype(np.float32) * float(rng.uniform(1.5, 3.5))
+        self.grain = rng.standard_normal(self.height * self.width * 3 + (1 << 16)).astype(np.float32)
+        self.grain *= float(rng.uniform(1.5, 3.5))
         c, s = math.cos(placed.rotation), math.sin(placed.rotation)
         self._g2l = np.array([[c, s], [-s, c]])
         self._origin = np.asarray(placed.origin_xy, dtype=np.float64)
@@ -213,7 +214,7 @@ class SceneRenderer:
             polys.append(np.round(pts * 8).astype(np.int32))
         if polys:
             cv2.fillPoly(mask, polys, 255, lineType=cv2.LINE_8, shift=3)
-        soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), 3.0)
+        soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), 2.0)
         shadow = (1.0 - 0.5 * soft).astype(np.float32)
         return Frame(t, np.asarray(ego_to_global, dtype=np.float64), placed, shadow, (x0, y0))
 
@@ -236,8 +237,8 @@ class SceneRenderer:
         return CameraImage(rgb, depth, res.ids, res.unoccluded, visible)
 
     def _noise_at(self, x: np.ndarray, y: np.ndarray, scale: float) -> np.ndarray:
-        i = np.floor(x * scale).astype(np.int64) & 255
-        j = np.floor(y * scale).astype(np.int64) & 255
+        i = np.floor(x * np.float32(scale)).astype(np.int32) & 255
+        j = np.floor(y * np.float32(scale)).astype(np.int32) & 255
         return self.noise[i, j]
 
     def _shade(self, grid: CameraRays, res: CastResult, frame: Frame) -> np.ndarray:
@@ -296,9 +297,8 @@ class SceneRenderer:
                 block[mask] = self._haze(c, rng_m)
         # Sensor grain from a fixed pool at a random offset (cheap and deterministic).
         n = H * W * 3
-        off = int(self.rng.integers(0, self.grain.size))
-        idx = (off + np.arange(n)) % self.grain.size
-        out = color.reshape(-1) * 255.0 + self.grain[idx]
+        off = int(self.rng.integers(0, self.grain.size - n + 1))
+        out = color.reshape(-1) * 255.0 + self.grain[off : off + n]
         return np.clip(out, 0, 255).astype(np.uint8).reshape(H, W, 3)
 
     def _haze(self, c: np.ndarray, dist: np.ndarray) -> np.ndarray:

@@ -48,6 +48,8 @@ __all__ = [
     "WorldConfig",
     "generate_world",
     "build_scene",
+    "read_world_config",
+    "scene_name",
     "SceneSpec",
     "visibility_token",
     "ANNOTATION_RANGE_M",
@@ -177,6 +179,21 @@ class WorldConfig:
         return {"train": names[: self.num_scenes - n_val], "val": names[self.num_scenes - n_val :]}
 
 
+def read_world_config(root) -> WorldConfig:
+    """The :class:`WorldConfig` a world under ``root`` was generated with (from its marker file).
+
+    Raises:
+        FileNotFoundError: if ``root`` holds no ``bevkit_world.json``.
+    """
+    path = Path(root) / WORLD_MARKER
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: {root} is not a generated synthetic world")
+    with open(path, encoding="utf-8") as f:
+        marker = json.load(f)
+    names = WorldConfig.__dataclass_fields__
+    return WorldConfig(**{k: marker[k] for k in names})
+
+
 def scene_name(index: int) -> str:
     return f"synth-{index:04d}"
 
@@ -260,6 +277,11 @@ def build_scene(config: WorldConfig, index: int) -> SceneSpec:
     mid = np.array([travel / 2, 0.0])
     origin = np.asarray(center) - np.array([c * mid[0] - s * mid[1], s * mid[0] + c * mid[1]])
     placed = local.to_global(origin, rotation)
+    # Instance tokens for every object of an annotated category (only those in range get annotations).
+    inst = _Tokens([config.seed, index, 5])
+    for ob in placed.objects:
+        if ob.annotated:
+            ob.instance_token = inst()
     renderer = SceneRenderer(
         local,
         placed,
@@ -355,7 +377,7 @@ def _generate_scene(config: WorldConfig, index: int, root: Path, shared: dict, p
                 break
         if near:
             annotated.append(i)
-    inst_tokens = {i: tok() for i in annotated}
+    inst_tokens = {i: objects[i].instance_token for i in annotated}
     ann_tokens = {(i, k): tok() for i in annotated for k in range(n)}
 
     sd_chain: dict[str, list[dict]] = {ch: [] for ch in (*CAMERA_CHANNELS, LIDAR_CHANNEL)}
