@@ -38,13 +38,13 @@ TINY = dict(num_scenes=2, samples_per_scene=3, seed=7, image_width=320, image_he
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
+def synth_world(tmp_path_factory) -> Path:
     return generate_world(tmp_path_factory.mktemp("synth") / "world", **TINY)
 
 
 @pytest.fixture(scope="module")
-def nusc(world) -> NuScenes:
-    return NuScenes(SYNTHETIC_VERSION, str(world), verbose=False)
+def synth_nusc(synth_world) -> NuScenes:
+    return NuScenes(SYNTHETIC_VERSION, str(synth_world), verbose=False)
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
@@ -56,43 +56,47 @@ def _tree_digest(root: Path) -> dict[str, str]:
 
 
 # ------------------------------------------------------------------------------- tables
-def test_devkit_loads_the_world(world, nusc):
-    assert len(nusc.scene) == 2 and len(nusc.sample) == 6
-    for sample in nusc.sample:
+def test_devkit_loads_the_world(synth_world, synth_nusc):
+    assert len(synth_nusc.scene) == 2 and len(synth_nusc.sample) == 6
+    for sample in synth_nusc.sample:
         assert set(sample["data"]) == {*CAMERA_CHANNELS, "LIDAR_TOP"}
         assert len(sample["anns"]) > 10
         for ch in CAMERA_CHANNELS:
-            sd = nusc.get("sample_data", sample["data"][ch])
+            sd = synth_nusc.get("sample_data", sample["data"][ch])
             assert (sd["width"], sd["height"]) == (320, 180)
-            img = cv2.imread(str(world / sd["filename"]))
+            img = cv2.imread(str(synth_world / sd["filename"]))
             assert img is not None and img.shape == (180, 320, 3)
             if ch == "CAM_FRONT":  # nuScenes' intrinsics scaled from 1600 x 900 to 320 x 180
-                K = np.array(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
+                K = np.array(
+                    synth_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"]
+                )
                 assert K[0, 0] == pytest.approx(1266.417203046554 * 0.2)
                 assert K[1, 2] == pytest.approx(491.50706579294757 * 0.2)
     # Official taxonomy: the devkit's own class colour map knows every category name.
-    names = {nusc.get("sample_annotation", a)["category_name"] for s in nusc.sample for a in s["anns"]}
+    names = {
+        synth_nusc.get("sample_annotation", a)["category_name"] for s in synth_nusc.sample for a in s["anns"]
+    }
     assert names <= set(get_colormap()), names - set(get_colormap())
     assert any(n.startswith("vehicle.") for n in names) and any(
         n.startswith("human.pedestrian") for n in names
     )
 
 
-def test_sample_data_chains_and_sweeps(nusc):
-    for scene in nusc.scene:
+def test_sample_data_chains_and_sweeps(synth_nusc):
+    for scene in synth_nusc.scene:
         samples = []
         tok = scene["first_sample_token"]
         while tok:
-            samples.append(nusc.get("sample", tok))
+            samples.append(synth_nusc.get("sample", tok))
             tok = samples[-1]["next"]
         assert len(samples) == scene["nbr_samples"] == 3
         assert samples[-1]["token"] == scene["last_sample_token"]
         for ch in (*CAMERA_CHANNELS, "LIDAR_TOP"):
-            sd = nusc.get("sample_data", samples[0]["data"][ch])
+            sd = synth_nusc.get("sample_data", samples[0]["data"][ch])
             assert sd["prev"] == ""
             chain = [sd]
             while chain[-1]["next"]:
-                nxt = nusc.get("sample_data", chain[-1]["next"])
+                nxt = synth_nusc.get("sample_data", chain[-1]["next"])
                 assert nxt["prev"] == chain[-1]["token"]
                 chain.append(nxt)
             times = [s["timestamp"] for s in chain]
@@ -103,20 +107,22 @@ def test_sample_data_chains_and_sweeps(nusc):
             assert len(sweeps) == (2 if ch == "LIDAR_TOP" else 0)
             for sw in sweeps:
                 # A sweep belongs to the next keyframe's sample.
-                owner = nusc.get("sample", sw["sample_token"])
-                assert owner["prev"] and nusc.get("sample", owner["prev"])["timestamp"] < sw["timestamp"]
+                owner = synth_nusc.get("sample", sw["sample_token"])
+                assert (
+                    owner["prev"] and synth_nusc.get("sample", owner["prev"])["timestamp"] < sw["timestamp"]
+                )
                 assert sw["timestamp"] < owner["timestamp"]
                 assert sw["filename"].startswith("sweeps/LIDAR_TOP/")
             # One ego pose per sample_data.
             assert len({s["ego_pose_token"] for s in chain}) == len(chain)
 
 
-def test_instances_are_consistent_across_samples(nusc):
+def test_instances_are_consistent_across_samples(synth_nusc):
     moved = 0
-    for inst in nusc.instance:
-        chain = [nusc.get("sample_annotation", inst["first_annotation_token"])]
+    for inst in synth_nusc.instance:
+        chain = [synth_nusc.get("sample_annotation", inst["first_annotation_token"])]
         while chain[-1]["next"]:
-            chain.append(nusc.get("sample_annotation", chain[-1]["next"]))
+            chain.append(synth_nusc.get("sample_annotation", chain[-1]["next"]))
         assert chain[-1]["token"] == inst["last_annotation_token"]
         assert len(chain) == inst["nbr_annotations"]
         assert len({a["sample_token"] for a in chain}) == len(chain)
@@ -132,8 +138,8 @@ def test_instances_are_consistent_across_samples(nusc):
     assert moved > 5  # traffic and pedestrians move over the scene
 
 
-def test_visibility_tokens_come_from_occlusion(nusc):
-    tokens = [a["visibility_token"] for a in nusc.sample_annotation]
+def test_visibility_tokens_come_from_occlusion(synth_nusc):
+    tokens = [a["visibility_token"] for a in synth_nusc.sample_annotation]
     assert tokens.count("1") > 0 and tokens.count("4") > 0
     assert visibility_token(0, 0) == "1"
     assert [visibility_token(v, 100) for v in (39, 40, 59, 60, 79, 80, 100)] == [
@@ -147,8 +153,8 @@ def test_visibility_tokens_come_from_occlusion(nusc):
     ]
 
 
-def test_splits_are_bevkits_own(world):
-    splits = json.loads((world / SYNTHETIC_VERSION / "bevkit_splits.json").read_text())
+def test_splits_are_bevkits_own(synth_world):
+    splits = json.loads((synth_world / SYNTHETIC_VERSION / "bevkit_splits.json").read_text())
     assert set(splits) == {"train", "val"}
     assert not set(splits["train"]) & set(splits["val"])
     assert sorted(splits["train"] + splits["val"]) == ["synth-0000", "synth-0001"]
@@ -157,29 +163,31 @@ def test_splits_are_bevkits_own(world):
 
 
 # ------------------------------------------------------------------------------- geometry
-def _scene_index(nusc, sample) -> int:
-    return int(nusc.get("scene", sample["scene_token"])["name"].split("-")[1])
+def _scene_index(synth_nusc, sample) -> int:
+    return int(synth_nusc.get("scene", sample["scene_token"])["name"].split("-")[1])
 
 
-def test_devkit_boxes_cover_rendered_pixels_and_depth_lies_inside(world, nusc):
+def test_devkit_boxes_cover_rendered_pixels_and_depth_lies_inside(synth_world, synth_nusc):
     """Project every box with the devkit; the object's rendered pixels and exact depth must fall in it."""
-    config = read_world_config(world)
+    config = read_world_config(synth_world)
     checked_pixels = checked_boxes = 0
-    for sample in nusc.sample:
-        spec = build_scene(config, _scene_index(nusc, sample))
+    for sample in synth_nusc.sample:
+        spec = build_scene(config, _scene_index(synth_nusc, sample))
         token_to_id = {ob.instance_token: i + 1 for i, ob in enumerate(spec.placed.objects) if ob.annotated}
-        k = [s["token"] for s in nusc.sample if s["scene_token"] == sample["scene_token"]].index(
+        k = [s["token"] for s in synth_nusc.sample if s["scene_token"] == sample["scene_token"]].index(
             sample["token"]
         )
         frame = spec.frame(k * 0.5)
         for ch in CAMERA_CHANNELS:
             sd_token = sample["data"][ch]
-            path, boxes, K = nusc.get_sample_data(sd_token, box_vis_level=BoxVisibility.ANY)
+            path, boxes, K = synth_nusc.get_sample_data(sd_token, box_vis_level=BoxVisibility.ANY)
             ids = spec.renderer.render_camera(ch, frame, shade=False).ids
-            depth = load_exact_depth(exact_depth_path(world, nusc.get("sample_data", sd_token)["filename"]))
+            depth = load_exact_depth(
+                exact_depth_path(synth_world, synth_nusc.get("sample_data", sd_token)["filename"])
+            )
             assert depth.shape == ids.shape == (180, 320)
             for box in boxes:
-                ann = nusc.get("sample_annotation", box.token)
+                ann = synth_nusc.get("sample_annotation", box.token)
                 rows, cols = np.nonzero(ids == token_to_id[ann["instance_token"]])
                 corners = box.corners()  # [3, 8] in the camera frame (devkit's own calibration chain)
                 if rows.size == 0 or corners[2].min() < 0.1:
@@ -196,14 +204,14 @@ def test_devkit_boxes_cover_rendered_pixels_and_depth_lies_inside(world, nusc):
     assert checked_boxes > 50 and checked_pixels > 10_000
 
 
-def test_lidar_points_in_devkit_boxes_match_num_lidar_pts(world, nusc):
+def test_lidar_points_in_devkit_boxes_match_num_lidar_pts(synth_world, synth_nusc):
     matched = 0
-    for sample in nusc.sample:
-        sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-        pc = LidarPointCloud.from_file(str(world / sd["filename"]))
+    for sample in synth_nusc.sample:
+        sd = synth_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pc = LidarPointCloud.from_file(str(synth_world / sd["filename"]))
         assert pc.points.shape[0] == 4 and pc.points.shape[1] > 5000
-        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        cs = synth_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        pose = synth_nusc.get("ego_pose", sd["ego_pose_token"])
         # The lidar is mounted yawed by -90 deg: its x axis points to the ego's right.
         assert Quaternion(cs["rotation"]).rotation_matrix @ [1, 0, 0] == pytest.approx([0, -1, 0], abs=1e-9)
         to_global = transform_matrix(pose["translation"], Quaternion(pose["rotation"])) @ transform_matrix(
@@ -214,14 +222,14 @@ def test_lidar_points_in_devkit_boxes_match_num_lidar_pts(world, nusc):
         assert ground.mean() > 0.3  # the road is flat at global z = 0
         above = pts[:, pts[2] > 0.01]
         for tok in sample["anns"]:
-            ann = nusc.get("sample_annotation", tok)
-            count = int(points_in_box(nusc.get_box(tok), above).sum())
+            ann = synth_nusc.get("sample_annotation", tok)
+            count = int(points_in_box(synth_nusc.get_box(tok), above).sum())
             assert count == ann["num_lidar_pts"], (ann["category_name"], count, ann["num_lidar_pts"])
             matched += count > 0
     assert matched > 20
 
 
-def test_map_expansion_loads_and_matches_the_scene(world, nusc):
+def test_map_expansion_loads_and_matches_the_scene(synth_world, synth_nusc):
     layers = [
         "drivable_area",
         "road_segment",
@@ -235,11 +243,11 @@ def test_map_expansion_loads_and_matches_the_scene(world, nusc):
     ]
     maps = {}
     lanes_seen = 0
-    for sample in nusc.sample:
-        log = nusc.get("log", nusc.get("scene", sample["scene_token"])["log_token"])
+    for sample in synth_nusc.sample:
+        log = synth_nusc.get("log", synth_nusc.get("scene", sample["scene_token"])["log_token"])
         loc = log["location"]
         if loc not in maps:
-            maps[loc] = NuScenesMap(str(world), loc)
+            maps[loc] = NuScenesMap(str(synth_world), loc)
             assert set(maps[loc].json_obj) >= {
                 "node",
                 "line",
@@ -252,7 +260,9 @@ def test_map_expansion_loads_and_matches_the_scene(world, nusc):
                 *layers,
             }
         m = maps[loc]
-        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+        pose = synth_nusc.get(
+            "ego_pose", synth_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"]
+        )
         x, y = pose["translation"][:2]
         yaw = Quaternion(pose["rotation"]).yaw_pitch_roll[0]
         mask = m.get_map_mask((x, y, 100, 100), math.degrees(yaw), layers, (200, 200))
@@ -262,26 +272,26 @@ def test_map_expansion_loads_and_matches_the_scene(world, nusc):
         # Annotated objects stand where the map says they can: vehicles that move on roads,
         # pedestrians on walkways or crossings.
         for tok in sample["anns"]:
-            ann = nusc.get("sample_annotation", tok)
-            attrs = {nusc.get("attribute", a)["name"] for a in ann["attribute_tokens"]}
+            ann = synth_nusc.get("sample_annotation", tok)
+            attrs = {synth_nusc.get("attribute", a)["name"] for a in ann["attribute_tokens"]}
             px, py = ann["translation"][:2]
             on = m.layers_on_point(px, py, ["drivable_area", "walkway", "ped_crossing"])
             if "vehicle.moving" in attrs:
                 assert on["drivable_area"], ann["category_name"]
             if "pedestrian.moving" in attrs:
                 assert on["walkway"] or on["ped_crossing"], ann["category_name"]
-    assert lanes_seen == len(nusc.sample)
+    assert lanes_seen == len(synth_nusc.sample)
 
 
-def test_images_show_the_painted_map(world, nusc):
+def test_images_show_the_painted_map(synth_world, synth_nusc):
     """Road paint seen in the front camera is bright where the map has a divider or crossing."""
-    config = read_world_config(world)
-    sample = nusc.sample[0]
-    spec = build_scene(config, _scene_index(nusc, sample))
+    config = read_world_config(synth_world)
+    sample = synth_nusc.sample[0]
+    spec = build_scene(config, _scene_index(synth_nusc, sample))
     frame = spec.frame(0.0)
     cam = spec.renderer.render_camera("CAM_FRONT", frame, shade=False)
-    sd = nusc.get("sample_data", sample["data"]["CAM_FRONT"])
-    img = cv2.cvtColor(cv2.imread(str(world / sd["filename"])), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    sd = synth_nusc.get("sample_data", sample["data"]["CAM_FRONT"])
+    img = cv2.cvtColor(cv2.imread(str(synth_world / sd["filename"])), cv2.COLOR_BGR2GRAY).astype(np.float32)
     road = cam.ids == 0
     # Compare the ground label the renderer used (from the map geometry) with the JPEG brightness.
     grid = spec.renderer.camera_grid("CAM_FRONT", frame.ego_to_global)
@@ -339,10 +349,10 @@ def test_bad_sizes_are_clear_errors(tmp_path, bad):
     assert not (tmp_path / "w").exists()
 
 
-def test_exact_depth_format(world, nusc):
-    sd = nusc.get("sample_data", nusc.sample[0]["data"]["CAM_FRONT"])
-    path = exact_depth_path(world, sd["filename"])
-    assert path == world / "depth" / "CAM_FRONT" / (Path(sd["filename"]).stem + ".png")
+def test_exact_depth_format(synth_world, synth_nusc):
+    sd = synth_nusc.get("sample_data", synth_nusc.sample[0]["data"]["CAM_FRONT"])
+    path = exact_depth_path(synth_world, sd["filename"])
+    assert path == synth_world / "depth" / "CAM_FRONT" / (Path(sd["filename"]).stem + ".png")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16
     d = load_exact_depth(path)
@@ -351,12 +361,12 @@ def test_exact_depth_format(world, nusc):
     assert (d[0] == 0).mean() > 0.3 and (d[-1] > 0).all()  # sky on top, ground at the bottom
     # Hand-worked: the bottom row of CAM_FRONT sees the flat road (ego z = 0 is the ground), so the
     # ray K^-1 [u, v, 1], turned into the ego frame, reaches z = 0 at t = -cam_height / ray_z.
-    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    cs = synth_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
     K, R = np.array(cs["camera_intrinsic"]), Quaternion(cs["rotation"]).rotation_matrix
     for col in (150, 160, 170):
         ray = R @ np.linalg.inv(K) @ [col + 0.5, 179.5, 1.0]
         assert d[179, col] == pytest.approx(-cs["translation"][2] / ray[2], abs=1 / 256)
     with pytest.raises(ValueError, match="samples/CAM_FRONT"):
-        exact_depth_path(world, "CAM_FRONT.jpg")
+        exact_depth_path(synth_world, "CAM_FRONT.jpg")
     with pytest.raises(FileNotFoundError):
-        load_exact_depth(world / "depth" / "nope.png")
+        load_exact_depth(synth_world / "depth" / "nope.png")

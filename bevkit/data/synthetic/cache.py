@@ -62,8 +62,9 @@ def read_world_marker(root) -> dict | None:
         return None
 
 
-def world_is_current(root, config: WorldConfig = DEFAULT_WORLD) -> bool:
-    """True if ``root`` holds a complete world of this generator version and these sizes."""
+def world_is_current(root, config: WorldConfig | None = None) -> bool:
+    """True if ``root`` holds a complete world of this generator version and ``config`` (default: demo)."""
+    config = DEFAULT_WORLD if config is None else config
     marker = read_world_marker(root)
     if not marker:
         return False
@@ -95,14 +96,14 @@ def ensure_default_world(progress: bool = True) -> Path:
     """
     root = default_data_root()
     user_root = bool(os.environ.get(DATA_ROOT_ENV))
-    if world_is_current(root):
+    c = DEFAULT_WORLD
+    if world_is_current(root, c):
         return root
     if user_root and root.is_dir() and any(root.iterdir()) and read_world_marker(root) is None:
         return root
     with _exclusive_lock(root.parent / f".{root.name}.lock"):
-        if world_is_current(root):  # another process generated it while we waited
+        if world_is_current(root, c):  # another process generated it while we waited
             return root
-        c = DEFAULT_WORLD
         print(
             f"bevkit: generating the synthetic demo world ({c.num_scenes} scenes x {c.samples_per_scene} "
             f"samples, {c.image_width}x{c.image_height}) in {root} (a few minutes, once); set "
