@@ -17,7 +17,7 @@ import torch
 
 from .cameras import OrthoCamera, PinholeCamera
 from .projection import EPS2D, project_gaussians, quat_scale_to_covariance
-from .rasterize_torch import DEFAULT_LANE_BUDGET, rasterize_sorted
+from .rasterize_torch import DEFAULT_PAIR_BUDGET, rasterize_sorted
 
 __all__ = ["RenderOutput", "rasterize_gaussians", "rasterize_gaussians_batched", "select_backend", "BACKENDS"]
 
@@ -104,7 +104,7 @@ def _check_inputs(means, opacities, features, covariances, quats, scales, backgr
 
 
 def _render_one_torch(means, opacities, features, camera, width, height, covariances, background,
-                      near, far, eps2d, lane_budget) -> RenderOutput:
+                      near, far, eps2d, pair_budget) -> RenderOutput:
     C = features.shape[-1]
     proj = project_gaussians(means, covariances, camera, width, height, opacities=opacities,
                              eps2d=eps2d, near=near, far=far)
@@ -123,7 +123,7 @@ def _render_one_torch(means, opacities, features, camera, width, height, covaria
     ones = torch.ones_like(depth)[:, None]
     stacked = torch.cat([features[idx], depth[:, None], ones], dim=1)
     out = rasterize_sorted(proj.means2d[idx], proj.conics[idx], opacities[idx], stacked, height, width,
-                           lane_budget=lane_budget)
+                           pair_budget=pair_budget)
     alpha = out[..., C + 1]
     feats = out[..., :C]
     if background is not None:
@@ -136,7 +136,7 @@ def rasterize_gaussians(means: torch.Tensor, opacities: torch.Tensor, features: 
                         covariances: torch.Tensor | None = None, quats: torch.Tensor | None = None,
                         scales: torch.Tensor | None = None, background: torch.Tensor | None = None,
                         backend: str = "auto", near: float = 0.01, far: float = 1e10, eps2d: float = EPS2D,
-                        lane_budget: int = DEFAULT_LANE_BUDGET) -> RenderOutput:
+                        pair_budget: int = DEFAULT_PAIR_BUDGET) -> RenderOutput:
     """Render Gaussians through one camera.
 
     Args:
@@ -150,7 +150,7 @@ def rasterize_gaussians(means: torch.Tensor, opacities: torch.Tensor, features: 
         background: ``[C]``, added as ``T * background``.
         backend: ``"auto"``, ``"torch"`` or ``"gsplat"`` (see :func:`select_backend`).
         near, far: depth cull planes; eps2d: the 2D blur gsplat adds (0.3 px^2).
-        lane_budget: torch backend only; candidate lanes per chunk, which bounds memory.
+        pair_budget: torch backend only; candidate pairs per chunk, which bounds memory.
 
     Returns:
         :class:`RenderOutput` with ``features [H, W, C]``, ``depth [H, W]``, ``alpha [H, W]``,
@@ -159,7 +159,7 @@ def rasterize_gaussians(means: torch.Tensor, opacities: torch.Tensor, features: 
     out = rasterize_gaussians_batched(
         means, opacities, features, [camera], width, height, covariances=covariances, quats=quats,
         scales=scales, background=None if background is None else background[None], backend=backend,
-        near=near, far=far, eps2d=eps2d, lane_budget=lane_budget)
+        near=near, far=far, eps2d=eps2d, pair_budget=pair_budget)
     return RenderOutput(features=out.features[0], depth=out.depth[0], alpha=out.alpha[0])
 
 
@@ -168,7 +168,7 @@ def rasterize_gaussians_batched(means: torch.Tensor, opacities: torch.Tensor, fe
                                 covariances: torch.Tensor | None = None, quats: torch.Tensor | None = None,
                                 scales: torch.Tensor | None = None, background: torch.Tensor | None = None,
                                 backend: str = "auto", near: float = 0.01, far: float = 1e10,
-                                eps2d: float = EPS2D, lane_budget: int = DEFAULT_LANE_BUDGET) -> RenderOutput:
+                                eps2d: float = EPS2D, pair_budget: int = DEFAULT_PAIR_BUDGET) -> RenderOutput:
     """Render Gaussians through ``V`` cameras of one image size.
 
     The Gaussians are shared by all views (``means [N, 3]`` and the rest without a view
@@ -228,7 +228,7 @@ def rasterize_gaussians_batched(means: torch.Tensor, opacities: torch.Tensor, fe
         renders.append(_render_one_torch(
             pick(means), pick(opacities), pick(features), cam.to(device=means.device, dtype=means.dtype),
             width, height, pick(covariances), None if background is None else background[v],
-            near, far, eps2d, lane_budget))
+            near, far, eps2d, pair_budget))
     return RenderOutput(features=torch.stack([r.features for r in renders]),
                         depth=torch.stack([r.depth for r in renders]),
                         alpha=torch.stack([r.alpha for r in renders]))

@@ -2,27 +2,33 @@
 
 The rules are gsplat 1.5.3's: pixel centres at ``(j + 0.5, i + 0.5)``,
 ``sigma = 0.5 (a dx^2 + c dy^2) + b dx dy``, ``alpha = min(0.999, o exp(-sigma))``, a pair is
-skipped when ``sigma < 0`` or ``alpha < 1/255``, and a pixel stops before the Gaussian that
-would bring its transmittance to ``T <= 1e-4``. Gaussians blend front to back in the order
-they are given (the caller sorts them by camera depth).
+skipped when ``alpha < 1/255`` (the conic is positive definite, so ``sigma >= 0``), and a
+pixel stops before the Gaussian that would bring its transmittance to ``T <= 1e-4``.
+Gaussians blend front to back in the order they are given (the caller sorts by depth).
 
-How it runs (see ``docs/rasteriser.md``):
+How it runs (details and measurements in ``docs/rasteriser.md``):
 
-1. Each Gaussian's ``alpha >= 1/255`` ellipse is cut into row segments, and each segment
-   into blocks of ``BLOCK`` pixels; a (Gaussian, block) pair carries ``BLOCK`` lanes.
-2. One stable sort of the block pairs by block key puts every pixel's Gaussians in depth
-   order without sorting the (much more numerous) pixel pairs.
-3. The transmittance is an exclusive segmented cumsum of ``log1p(-alpha)`` in float64 over
-   the ``[pairs, BLOCK]`` lanes; the early stop is a mask on its inclusive value.
-4. Kept pairs are compacted into a pixel-major CSR matrix ``W [H*W, M]`` of blending
-   weights, and the image is ``W @ features`` (an MKL sparse matmul on CPU).
-5. The backward reuses the saved weights: ``s = G . f`` per pair (a sampled matmul),
-   a reverse segmented cumsum for the transmittance terms, and two Gaussian-major sparse
-   matmuls for the feature gradient and the moments of the 2D-mean/conic gradients.
+1. Each Gaussian's ``alpha >= 1/255`` ellipse (slightly padded) is cut analytically into
+   row spans, and each span into aligned blocks of ``BLOCK`` pixels: a *block pair*.
+2. One sort of the block pairs by (block, depth rank) lists every block's Gaussians front
+   to back; the pixel pairs, several times more numerous, are never sorted.
+3. A nonzero over the transposed ``[BLOCK, block pairs]`` span mask emits the pixel pairs
+   grouped by pixel (lane-major pixel numbering, see ``_Layout``) and front to back.
+4. The transmittance is a segmented prefix sum of ``log1p(-alpha)`` accumulated in float64
+   (a float32 prefix over millions of pairs loses it); the early stop and the exact 1/255
+   test zero a pair's alpha and weight in place, so no second compaction is needed.
+5. The image is ``W @ features`` with ``W`` the CSR matrix of blending weights
+   ``alpha T`` (an MKL sparse matmul on CPU).
+6. The backward reuses the saved weights: ``s = G . f`` per pair (a sampled matmul), a
+   reverse segmented sum for the transmittance terms, and two Gaussian-major sparse matmuls,
+   one for the feature gradient and one for the moments ``sum v (1, x, y, x^2, xy, y^2)``
+   from which the gradients of the 2D means and conics follow in closed form.
 
-Work is split into chunks of consecutive (depth-sorted) Gaussians whose lane count fits
-``lane_budget``; the per-pixel log transmittance carries from one chunk to the next, so
-memory stays bounded whatever the footprints.
+Inside a chunk Gaussians are indexed in image order (by the pixel under their mean), so
+the sparse matmuls and the permutation between pixel-major and Gaussian-major order read
+memory nearly in sequence. Work is split into chunks of consecutive depth-sorted Gaussians
+whose pair estimate fits ``pair_budget``; each pixel's log transmittance carries from one
+chunk to the next, so memory stays bounded whatever the footprints.
 """
 
 from __future__ import annotations
@@ -33,36 +39,143 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["rasterize_sorted", "BLOCK", "ALPHA_MAX", "T_MIN", "DEFAULT_LANE_BUDGET"]
+__all__ = ["rasterize_sorted", "BLOCK", "ALPHA_MIN", "ALPHA_MAX", "T_MIN", "DEFAULT_PAIR_BUDGET"]
 
 BLOCK = 8
-ALPHA_MAX = 0.999
 ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.999
 T_MIN = 1e-4
 LOG_T_MIN = math.log(T_MIN)
-DEFAULT_LANE_BUDGET = 1 << 23
-# Candidate ellipses use a slightly larger threshold so float rounding never drops a
-# pixel whose exact alpha reaches 1/255; the exact test then filters.
+LOG_ALPHA_MAX = math.log(ALPHA_MAX)
+DEFAULT_PAIR_BUDGET = 1 << 22
+# Candidate ellipses use a slightly larger threshold so float rounding never drops a pixel
+# whose exact alpha reaches 1/255; the exact test then zeroes the few extra pairs.
 _THRESHOLD_PAD = 1e-3
 
 
 @dataclass
-class _ChunkPairs:
-    """The kept (pixel, Gaussian) pairs of one chunk, pixel-major (CSR), each pixel front to back.
+class _Layout:
+    """Pixel numbering inside the rasteriser; the image is padded to ``n_blk * BLOCK`` columns.
 
-    ``gauss`` is relative to the chunk start. ``gauss_major`` is the position of each
-    pair in the Gaussian-major order (filled only when a backward is needed).
+    A block key is ``row * n_blk + blk``. Pixel ``(row, blk * BLOCK + lane)`` has the
+    lane-major index ``lane * n_keys + key``: the CSR row of the blending matrix, and the
+    order in which a nonzero over the transposed ``[BLOCK, block pairs]`` mask emits pairs.
+    """
+
+    height: int
+    width: int
+
+    @property
+    def n_blk(self) -> int:
+        return (self.width + BLOCK - 1) // BLOCK
+
+    @property
+    def n_keys(self) -> int:
+        return self.height * self.n_blk
+
+    @property
+    def n_pix(self) -> int:
+        return self.n_keys * BLOCK
+
+    def to_image(self, rows: torch.Tensor) -> torch.Tensor:
+        """Lane-major ``[n_pix, C]`` to an image ``[H, W, C]``."""
+        C = rows.shape[-1]
+        img = rows.reshape(BLOCK, self.n_keys, C).transpose(0, 1).reshape(self.height, self.n_blk * BLOCK, C)
+        return img[:, : self.width]
+
+    def from_image(self, img: torch.Tensor) -> torch.Tensor:
+        """An image ``[H, W, C]`` to lane-major ``[n_pix, C]`` (padding columns are zero)."""
+        C = img.shape[-1]
+        padded = img.new_zeros(self.height, self.n_blk * BLOCK, C)
+        padded[:, : self.width] = img
+        return padded.reshape(self.n_keys, BLOCK, C).transpose(0, 1).reshape(self.n_pix, C)
+
+    def pixel_moments(self, device) -> torch.Tensor:
+        """``[n_pix, 6]`` float64 ``(1, px, py, px^2, px py, py^2)`` of each lane-major pixel centre."""
+        idx = torch.arange(self.n_pix, device=device)
+        lane, key = torch.div(idx, self.n_keys, rounding_mode="floor"), idx % self.n_keys
+        row, blk = torch.div(key, self.n_blk, rounding_mode="floor"), key % self.n_blk
+        px = (blk * BLOCK + lane).double() + 0.5
+        py = row.double() + 0.5
+        return torch.stack([torch.ones_like(px), px, py, px * px, px * py, py * py], dim=1)
+
+
+@dataclass
+class _ChunkPairs:
+    """The (pixel, Gaussian) pairs of one chunk: CSR over lane-major pixels, each pixel front to back.
+
+    Gaussians are numbered in the chunk's image order: local index ``i`` is the Gaussian
+    ``start + order[i]``. Pairs dropped by the early stop or by the exact 1/255 test keep
+    their slot with ``alpha = weight = 0``. ``gauss_crow``, ``gauss_col`` and ``gauss_slot``
+    describe the same pairs in Gaussian-major order, for the backward.
     """
 
     start: int
     stop: int
-    crow: torch.Tensor  # [H*W + 1] int32
-    pixel: torch.Tensor  # [P] int32
-    gauss: torch.Tensor  # [P] int32
+    order: torch.Tensor  # [Mc] int64
+    crow: torch.Tensor  # [n_pix + 1] int32
+    pixel: torch.Tensor  # [P] int32, lane-major pixel of each pair
+    gauss: torch.Tensor  # [P] int32, local Gaussian index
     alpha: torch.Tensor  # [P]
-    weight: torch.Tensor  # [P]
-    gauss_crow: torch.Tensor | None = None  # [M_chunk + 1] int32
-    gauss_major: torch.Tensor | None = None  # [P] int64
+    trans: torch.Tensor  # [P], transmittance in front of the pair
+    weight: torch.Tensor  # [P], alpha * trans
+    gauss_crow: torch.Tensor | None = None  # [Mc + 1] int32
+    gauss_col: torch.Tensor | None = None  # [P] int32, Gaussian-major order
+    gauss_slot: torch.Tensor | None = None  # [P] int64, each pair's Gaussian-major position
+
+
+@dataclass
+class _Ellipses:
+    """Per-Gaussian float64 geometry of the padded ``alpha >= 1/255`` ellipse, front to back."""
+
+    mx: torch.Tensor
+    my: torch.Tensor
+    a: torch.Tensor
+    b: torch.Tensor
+    c: torch.Tensor
+    det: torch.Tensor
+    level: torch.Tensor
+    log_o: torch.Tensor
+
+    @classmethod
+    def build(cls, means2d, conics, opac) -> _Ellipses:
+        a, b, c = conics.detach().double().unbind(-1)
+        o = opac.detach().double()
+        # alpha = o exp(-sigma) >= 1/255  <=>  sigma <= log(255 o).
+        level = torch.log(o * 255.0).clamp_min(0.0) * (1.0 + _THRESHOLD_PAD) + _THRESHOLD_PAD
+        m = means2d.detach().double()
+        return cls(mx=m[:, 0], my=m[:, 1], a=a, b=b, c=c, det=(a * c - b * b).clamp_min(1e-300),
+                   level=level, log_o=torch.log(o))
+
+    def select(self, index: torch.Tensor) -> _Ellipses:
+        return _Ellipses(*(torch.index_select(getattr(self, k), 0, index) for k in
+                           ("mx", "my", "a", "b", "c", "det", "level", "log_o")))
+
+    def pair_estimate(self, height: int, width: int) -> torch.Tensor:
+        """Upper bound ``[M]`` on each Gaussian's pair count: its ellipse's clipped bounding box."""
+        ex = torch.sqrt(2 * self.level * self.c / self.det)
+        ey = torch.sqrt(2 * self.level * self.a / self.det)
+        return (torch.clamp(2 * ey + 1, max=height) * torch.clamp(2 * ex + 1, max=width)).clamp_min(1.0)
+
+
+def _chunk_bounds(estimate: torch.Tensor, budget: int) -> list[tuple[int, int]]:
+    """Split ``[0, M)`` into consecutive ranges whose summed estimate stays near ``budget``."""
+    M = estimate.numel()
+    if M == 0:
+        return []
+    total = float(estimate.sum())
+    if total <= budget:
+        return [(0, M)]
+    cum = torch.cumsum(estimate, 0)
+    marks = torch.arange(1, int(total // budget) + 1, dtype=cum.dtype, device=cum.device) * budget
+    cuts = torch.searchsorted(cum, marks).tolist()
+    bounds, start = [], 0
+    for cut in cuts + [M]:
+        stop = max(min(cut, M), start + 1)
+        if start < M:
+            bounds.append((start, stop))
+            start = stop
+    return bounds
 
 
 def _ragged_arange(counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -71,294 +184,237 @@ def _ragged_arange(counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     owner = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts,
                                     output_size=total)
     starts = torch.cumsum(counts, 0) - counts
-    local = torch.arange(total, device=counts.device) - starts[owner]
+    local = torch.arange(total, device=counts.device) - torch.index_select(starts, 0, owner)
     return owner, local
 
 
-def _ellipse_threshold(opac: torch.Tensor) -> torch.Tensor:
-    """``sigma`` bound of ``alpha >= 1/255`` per Gaussian (float64), padded for rounding."""
-    level = torch.log(opac.double() * 255.0).clamp_min(0.0)
-    return level * (1.0 + _THRESHOLD_PAD) + _THRESHOLD_PAD
+def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``values[index]`` along dim 0; ``index_select`` is several times faster than ``[]`` on CPU."""
+    return torch.index_select(values, 0, index)
 
 
-def _lane_estimate(means2d, conics, opac, height, width) -> torch.Tensor:
-    """Upper bound on the lanes ``[M]`` each Gaussian expands to (rows x blocks x BLOCK)."""
-    a, b, c = conics.double().unbind(-1)
-    det = (a * c - b * b).clamp_min(1e-300)
-    level = _ellipse_threshold(opac)
-    ex = torch.sqrt(2 * level * c / det)
-    ey = torch.sqrt(2 * level * a / det)
-    rows = torch.clamp(2 * ey + 2, max=height)
-    blocks = torch.clamp((2 * ex + 2) / BLOCK + 2, max=math.ceil(width / BLOCK))
-    return (rows * blocks * BLOCK).clamp_min(1.0)
+def _empty_pairs(start, stop, order, layout, dtype, device, need_backward) -> _ChunkPairs:
+    none_i = torch.zeros(0, dtype=torch.int32, device=device)
+    none_f = torch.zeros(0, dtype=dtype, device=device)
+    pairs = _ChunkPairs(start=start, stop=stop, order=order,
+                        crow=torch.zeros(layout.n_pix + 1, dtype=torch.int32, device=device),
+                        pixel=none_i, gauss=none_i, alpha=none_f, trans=none_f, weight=none_f)
+    if need_backward:
+        pairs.gauss_crow = torch.zeros(stop - start + 1, dtype=torch.int32, device=device)
+        pairs.gauss_col = none_i
+        pairs.gauss_slot = torch.zeros(0, dtype=torch.int64, device=device)
+    return pairs
 
 
-def _chunk_bounds(lanes: torch.Tensor, budget: int) -> list[tuple[int, int]]:
-    """Split ``[0, M)`` into consecutive ranges whose summed lane estimate stays near ``budget``."""
-    M = lanes.numel()
-    if M == 0:
-        return []
-    total = float(lanes.sum())
-    if total <= budget:
-        return [(0, M)]
-    cum = torch.cumsum(lanes, 0)
-    marks = torch.arange(1, int(total // budget) + 1, dtype=cum.dtype, device=cum.device) * budget
-    cuts = torch.searchsorted(cum, marks).tolist()
-    bounds, start = [], 0
-    for cut in cuts + [M]:
-        stop = max(min(cut, M), start + 1)
-        if stop > start and start < M:
-            bounds.append((start, stop))
-            start = stop
-    return bounds
+def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dtype, carry_log_t,
+                  need_backward):
+    """The pairs of the depth-sorted Gaussians ``[start, stop)`` and each pixel's summed ``log1p(-alpha)``.
 
-
-def _expand_chunk(means2d, conics, opac, start, stop, height, width, carry_log_t, need_backward):
-    """Kept pairs of Gaussians ``[start, stop)`` and each pixel's summed ``log1p(-alpha)``.
-
-    ``carry_log_t [H*W]`` float64 is the log transmittance left by earlier chunks.
-    Returns ``(_ChunkPairs, chunk_log_t [H*W] or None)``.
+    ``carry_log_t [n_pix]`` float64 is the log transmittance left by earlier chunks (None
+    for a single chunk). Returns ``(_ChunkPairs, chunk_log_t [n_pix] or None)``.
     """
-    device, dtype = means2d.device, means2d.dtype
-    H, W = height, width
-    n_blocks_row = (W + BLOCK - 1) // BLOCK
-    mx, my = means2d[start:stop, 0], means2d[start:stop, 1]
-    a, b, c = conics[start:stop].unbind(-1)
-    o = opac[start:stop]
-    M = stop - start
+    device = ell_all.mx.device
+    H, W, n_blk, n_keys = layout.height, layout.width, layout.n_blk, layout.n_keys
+    Mc = stop - start
+    # Local numbering in image order; depth_rank[i] is local Gaussian i's rank in depth.
+    mx_d, my_d = ell_all.mx[start:stop], ell_all.my[start:stop]
+    image_key = (torch.floor(my_d).clamp(0, H - 1) * W + torch.floor(mx_d).clamp(0, W - 1)).long()
+    depth_rank = torch.sort(image_key, stable=True)[1]
+    ell = ell_all.select(depth_rank + start)
 
-    # Row segments of the padded alpha >= 1/255 ellipse, computed in float64.
-    a64, b64, c64, mx64, my64 = a.double(), b.double(), c.double(), mx.double(), my.double()
-    det = (a64 * c64 - b64 * b64).clamp_min(1e-300)
-    level = _ellipse_threshold(o)
-    ey = torch.sqrt(2 * level * a64 / det)
-    row0 = torch.ceil(my64 - ey - 0.5).clamp(0, H)
-    row1 = torch.floor(my64 + ey - 0.5).clamp(-1, H - 1)
-    n_rows = (row1 - row0 + 1).clamp_min(0).long()
-    seg_g, seg_local = _ragged_arange(n_rows)
-    seg_row = row0.long()[seg_g] + seg_local
-    dy = seg_row.double() + 0.5 - my64[seg_g]
-    disc = (2 * a64[seg_g] * level[seg_g] - det[seg_g] * dy * dy).clamp_min(0)
-    half = torch.sqrt(disc) / a64[seg_g]
-    centre = mx64[seg_g] - b64[seg_g] * dy / a64[seg_g]
+    # Row spans of each ellipse (pixel centres at +0.5), in float64.
+    ey = torch.sqrt(2 * ell.level * ell.a / ell.det)
+    row0 = torch.ceil(ell.my - ey - 0.5).clamp(0, H)
+    row1 = torch.floor(ell.my + ey - 0.5).clamp(-1, H - 1)
+    seg_g, seg_local = _ragged_arange((row1 - row0 + 1).clamp_min(0).long())
+    seg_row = _take(row0.long(), seg_g) + seg_local
+    a_s, b_s = _take(ell.a, seg_g), _take(ell.b, seg_g)
+    dy = seg_row.double() + 0.5 - _take(ell.my, seg_g)
+    half = torch.sqrt((2 * a_s * _take(ell.level, seg_g) - _take(ell.det, seg_g) * dy * dy).clamp_min(0)) / a_s
+    centre = _take(ell.mx, seg_g) - b_s * dy / a_s
     col0 = torch.ceil(centre - half - 0.5).clamp(0, W).long()
     col1 = torch.floor(centre + half - 0.5).clamp(-1, W - 1).long()
     blk0 = torch.div(col0, BLOCK, rounding_mode="floor")
-    n_blk = torch.where(col1 >= col0, torch.div(col1, BLOCK, rounding_mode="floor") - blk0 + 1,
-                        torch.zeros_like(col0))
+    n_blk_seg = (torch.div(col1, BLOCK, rounding_mode="floor") - blk0 + 1) * (col1 >= col0)
 
-    # Block pairs, Gaussian-major (= depth order); a stable sort by block key keeps depth order.
-    q_seg, q_local = _ragged_arange(n_blk)
-    q_key_gen = seg_row[q_seg] * n_blocks_row + blk0[q_seg] + q_local
-    key, perm = torch.sort(q_key_gen.int() if H * n_blocks_row < 2 ** 31 else q_key_gen, stable=True)
-    q_g = seg_g[q_seg[perm]]
-    key = key.long()
-    Q = key.numel()
-    if Q == 0:
-        return _empty_pairs(start, stop, H, W, M, dtype, device, need_backward), (
+    # Block pairs, generated Gaussian-major; sorting by (block key, depth rank) lists every
+    # block's Gaussians front to back.
+    q_seg, q_local = _ragged_arange(n_blk_seg)
+    if q_seg.numel() == 0:
+        return _empty_pairs(start, stop, depth_rank, layout, dtype, device, need_backward), (
             None if carry_log_t is None else torch.zeros_like(carry_log_t))
+    q_g_gen = _take(seg_g, q_seg)
+    q_blk = _take(blk0, q_seg) + q_local
+    key_gen = _take(seg_row, q_seg) * n_blk + q_blk
+    lo_gen = (_take(col0, q_seg) - q_blk * BLOCK).clamp_min(0)
+    hi_gen = (_take(col1, q_seg) - q_blk * BLOCK).clamp_max(BLOCK - 1)
+    sort_key = key_gen * Mc + _take(depth_rank, q_g_gen)
+    if n_keys * Mc < 2 ** 31:
+        sort_key = sort_key.to(torch.int32)
+    sort_key, perm = torch.sort(sort_key)  # keys are unique, so no stability is needed
+    key = torch.div(sort_key.long(), Mc, rounding_mode="floor")
+    q_g = _take(q_g_gen, perm)
+    lo, hi = _take(lo_gen, perm), _take(hi_gen, perm)
 
-    q_row = torch.div(key, n_blocks_row, rounding_mode="floor")
-    q_blk = key - q_row * n_blocks_row
-    lane = torch.arange(BLOCK, device=device)
-    cols = q_blk[:, None] * BLOCK + lane  # [Q, BLOCK]
-    dx = mx[q_g][:, None] - (cols.to(dtype) + 0.5)
-    dyq = (my[q_g] - (q_row.to(dtype) + 0.5))[:, None]
-    sigma = 0.5 * (a[q_g][:, None] * dx * dx + c[q_g][:, None] * dyq * dyq) + b[q_g][:, None] * dx * dyq
-    alpha = torch.clamp_max(o[q_g][:, None] * torch.exp(-sigma), ALPHA_MAX)
-    valid = (sigma >= 0) & (alpha >= ALPHA_MIN) & (cols < W)
-    del dx, dyq, sigma
+    # Exponent E = log o - sigma of every lane, a quadratic in the lane's offset from the
+    # block centre (one small matmul); alpha = exp(min(E, log 0.999)).
+    q_row = torch.div(key, n_blk, rounding_mode="floor")
+    q_col = (key - q_row * n_blk) * BLOCK
+    gy = _take(ell.my, q_g) - (q_row.double() + 0.5)
+    gx = _take(ell.mx, q_g) - (q_col.double() + 0.5 + 0.5 * (BLOCK - 1))
+    qa, qb, qc = _take(ell.a, q_g), _take(ell.b, q_g), _take(ell.c, q_g)
+    k0 = _take(ell.log_o, q_g) - (0.5 * qa * gx * gx + qb * gx * gy + 0.5 * qc * gy * gy)
+    k12 = torch.stack([qa * gx + qb * gy, -0.5 * qa], dim=1)
+    offset = torch.arange(BLOCK, device=device, dtype=torch.float64) - 0.5 * (BLOCK - 1)
+    exponent = torch.addmm(k0.to(dtype)[:, None], k12.to(dtype), torch.stack([offset, offset * offset]).to(dtype))
 
-    log_t = torch.where(valid, torch.log1p(-alpha.double()), torch.zeros((), dtype=torch.float64, device=device))
-    pixel = (q_row[:, None] * W + cols).clamp_max(H * W - 1)  # padded lanes are never kept
-    incl = torch.cumsum(log_t, 0)
-    seg_start = torch.ones(Q, dtype=torch.bool, device=device)
-    if Q > 1:
-        seg_start[1:] = key[1:] != key[:-1]
-    first = torch.cummax(torch.where(seg_start, torch.arange(Q, device=device), torch.zeros_like(key)), 0)[0]
-    incl -= (incl - log_t)[first]
+    # Lane-major nonzero over the span mask: pairs come out grouped by pixel, front to back.
+    lanes = torch.arange(BLOCK, device=device)[:, None]
+    lane, q = torch.nonzero((lanes >= lo[None, :]) & (lanes <= hi[None, :]), as_tuple=True)
+    pixel = lane * n_keys + _take(key, q)
+    crow = torch.searchsorted(pixel, torch.arange(layout.n_pix + 1, device=device))
+
+    alpha = _take(exponent.view(-1), q * BLOCK + lane).clamp_max_(LOG_ALPHA_MAX).exp_()
+    alpha.masked_fill_(alpha < ALPHA_MIN, 0.0)
+    log_t = alpha.neg().log1p_()
+    cum = torch.zeros(lane.numel() + 1, dtype=torch.float64, device=device)
+    torch.cumsum(log_t, 0, dtype=torch.float64, out=cum[1:])
+    row_base = _take(cum, crow[:-1])
     if carry_log_t is not None:
-        incl += carry_log_t[pixel]
-    keep = valid & (incl > LOG_T_MIN)
-    excl = incl - log_t
-    del incl
-
-    # Compact the kept lanes into pixel-major CSR order: a pair's slot is its pixel's row
-    # start plus the number of kept pairs in front of it in that pixel.
-    keep_i = keep.to(torch.int32)
-    rank = torch.cumsum(keep_i, 0, dtype=torch.int32) - keep_i
-    rank -= rank[first].clone()
-    flat = torch.nonzero(keep.reshape(-1)).squeeze(1)
-    kq = torch.div(flat, BLOCK, rounding_mode="floor")
-    pix_k = pixel.reshape(-1)[flat]
-    counts = torch.bincount(pix_k, minlength=H * W)
-    crow = torch.zeros(H * W + 1, dtype=torch.int64, device=device)
-    crow[1:] = torch.cumsum(counts, 0)
-    slot = crow[pix_k] + rank.reshape(-1)[flat]
-    alpha_k = alpha.reshape(-1)[flat]
-    weight_k = alpha_k * torch.exp(excl.reshape(-1)[flat]).to(dtype)
-    P = flat.numel()
-    out_pixel = torch.empty(P, dtype=torch.int32, device=device)
-    out_gauss = torch.empty(P, dtype=torch.int32, device=device)
-    out_alpha = torch.empty(P, dtype=dtype, device=device)
-    out_weight = torch.empty(P, dtype=dtype, device=device)
-    out_pixel[slot] = pix_k.to(torch.int32)
-    out_gauss[slot] = q_g[kq].to(torch.int32)
-    out_alpha[slot] = alpha_k
-    out_weight[slot] = weight_k
-    pairs = _ChunkPairs(start=start, stop=stop, crow=crow.to(torch.int32), pixel=out_pixel, gauss=out_gauss,
-                        alpha=out_alpha, weight=out_weight)
+        row_base = row_base - carry_log_t
+    incl = cum[1:] - _take(row_base, pixel)
+    alpha.masked_fill_(incl <= LOG_T_MIN, 0.0)
+    trans = (incl - log_t).to(dtype).exp_()
+    pairs = _ChunkPairs(start=start, stop=stop, order=depth_rank, crow=crow.to(torch.int32),
+                        pixel=pixel.to(torch.int32), gauss=_take(q_g, q).to(torch.int32),
+                        alpha=alpha, trans=trans, weight=alpha * trans)
 
     if need_backward:
-        # Gaussian-major slots: lanes in generation order run (Gaussian, row, block, lane),
-        # so a prefix count over generation indices ranks each pair inside its Gaussian.
-        gen_index = perm[kq] * BLOCK + (flat - kq * BLOCK)
-        marks = torch.zeros(Q * BLOCK, dtype=torch.int32, device=device)
-        marks[gen_index] = 1
-        gauss_slot = torch.cumsum(marks, 0, dtype=torch.int32)[gen_index].long() - 1
-        gauss_major = torch.empty(P, dtype=torch.int64, device=device)
-        gauss_major[slot] = gauss_slot
-        gcounts = torch.bincount(out_gauss.long(), minlength=M)
-        gcrow = torch.zeros(M + 1, dtype=torch.int64, device=device)
-        gcrow[1:] = torch.cumsum(gcounts, 0)
-        pairs.gauss_crow = gcrow.to(torch.int32)
-        pairs.gauss_major = gauss_major
+        # A pair's Gaussian-major slot: its block pair's start in generation order plus its
+        # lane's offset inside the span.
+        count_gen = hi_gen - lo_gen + 1
+        start_gen = torch.cumsum(count_gen, 0) - count_gen
+        slot = _take(_take(start_gen, perm) - lo, q) + lane
+        gcrow = torch.zeros(Mc + 1, dtype=torch.int64, device=device)
+        gcrow.index_add_(0, q_g_gen + 1, count_gen)
+        gcol = torch.empty(lane.numel(), dtype=torch.int32, device=device)
+        gcol.index_copy_(0, slot, pairs.pixel)
+        pairs.gauss_crow = torch.cumsum(gcrow, 0).to(torch.int32)
+        pairs.gauss_col = gcol
+        pairs.gauss_slot = slot
 
     chunk_log_t = None
     if carry_log_t is not None:
-        # All valid lanes, kept or not: a pixel that stopped here stays stopped in later chunks.
-        chunk_log_t = torch.bincount(pixel.reshape(-1), weights=log_t.reshape(-1), minlength=H * W)
+        # Every pair counts, kept or not: a pixel that stopped here stays stopped later.
+        chunk_log_t = _take(cum, crow[1:]) - _take(cum, crow[:-1])
     return pairs, chunk_log_t
-
-
-def _empty_pairs(start, stop, H, W, M, dtype, device, need_backward) -> _ChunkPairs:
-    none_i = torch.zeros(0, dtype=torch.int32, device=device)
-    none_f = torch.zeros(0, dtype=dtype, device=device)
-    pairs = _ChunkPairs(start=start, stop=stop, crow=torch.zeros(H * W + 1, dtype=torch.int32, device=device),
-                        pixel=none_i, gauss=none_i, alpha=none_f, weight=none_f)
-    if need_backward:
-        pairs.gauss_crow = torch.zeros(M + 1, dtype=torch.int32, device=device)
-        pairs.gauss_major = torch.zeros(0, dtype=torch.int64, device=device)
-    return pairs
 
 
 def _csr(crow, col, values, shape):
     with warnings.catch_warnings():
-        # CSR is a beta feature in torch; the structure is built correctly by construction.
+        # CSR is a beta feature in torch; the structure is correct by construction.
         warnings.simplefilter("ignore")
         return torch.sparse_csr_tensor(crow, col, values, size=shape, check_invariants=False)
 
 
 class _BlendGaussians(torch.autograd.Function):
-    """``image [H*W, C] = sum over front-to-back pairs of alpha T features`` (see module doc)."""
+    """``image [H, W, C] = sum over front-to-back pairs of alpha T features`` (see the module doc)."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opac, features, height, width, lane_budget):
-        H, W = height, width
-        M, C = features.shape
+    def forward(ctx, means2d, conics, opac, features, height, width, pair_budget):
+        layout = _Layout(height, width)
         need_backward = any(ctx.needs_input_grad[:4])
-        out = torch.zeros(H * W, C, dtype=features.dtype, device=features.device)
-        lanes = _lane_estimate(means2d, conics, opac, H, W)
-        bounds = _chunk_bounds(lanes, lane_budget)
-        carry = torch.zeros(H * W, dtype=torch.float64, device=features.device) if len(bounds) > 1 else None
+        ell = _Ellipses.build(means2d, conics, opac)
+        bounds = _chunk_bounds(ell.pair_estimate(height, width), pair_budget)
+        out = torch.zeros(layout.n_pix, features.shape[1], dtype=features.dtype, device=features.device)
+        carry = None
+        if len(bounds) > 1:
+            carry = torch.zeros(layout.n_pix, dtype=torch.float64, device=features.device)
         chunks = []
         for start, stop in bounds:
-            pairs, chunk_log_t = _expand_chunk(means2d, conics, opac, start, stop, H, W, carry, need_backward)
+            pairs, chunk_log_t = _expand_chunk(ell, start, stop, layout, features.dtype, carry, need_backward)
             if pairs.weight.numel():
-                Wm = _csr(pairs.crow, pairs.gauss, pairs.weight, (H * W, stop - start))
-                out += Wm @ features[start:stop]
+                local_features = _take(features, pairs.order + start)
+                out += _csr(pairs.crow, pairs.gauss, pairs.weight, (layout.n_pix, stop - start)) @ local_features
             if carry is not None:
                 carry += chunk_log_t
             chunks.append(pairs)
         ctx.chunks = chunks
-        ctx.shape = (H, W)
+        ctx.layout = layout
         ctx.save_for_backward(means2d, conics, opac, features)
-        return out
+        return layout.to_image(out)
 
     @staticmethod
-    def backward(ctx, grad_out):
+    def backward(ctx, grad_image):
         means2d, conics, opac, features = ctx.saved_tensors
-        H, W = ctx.shape
-        M, C = features.shape
+        layout = ctx.layout
         device, dtype = features.device, features.dtype
-        grad_out = grad_out.contiguous()
+        grad_out = layout.from_image(grad_image)
         g_means2d = torch.zeros_like(means2d)
         g_conics = torch.zeros_like(conics)
         g_opac = torch.zeros_like(opac)
         g_features = torch.zeros_like(features)
-        ys, xs = torch.meshgrid(torch.arange(H, device=device, dtype=torch.float64) + 0.5,
-                                torch.arange(W, device=device, dtype=torch.float64) + 0.5, indexing="ij")
-        xs, ys = xs.reshape(-1), ys.reshape(-1)
-        pixel_moments = torch.stack([torch.ones_like(xs), xs, ys, xs * xs, xs * ys, ys * ys], dim=1)
-        # Sum over later chunks of w * (G . f) per pixel, filled back to front.
-        later = torch.zeros(H * W, dtype=torch.float64, device=device)
+        moments = layout.pixel_moments(device)
+        # Sum over later chunks of w (G . f) per pixel, filled back to front.
+        later = torch.zeros(layout.n_pix, dtype=torch.float64, device=device)
         for pairs in reversed(ctx.chunks):
             P = pairs.weight.numel()
             if P == 0:
                 continue
-            start, stop = pairs.start, pairs.stop
-            Mc = stop - start
-            f = features[start:stop]
-            pattern = _csr(pairs.crow, pairs.gauss, torch.zeros(P, dtype=dtype, device=device), (H * W, Mc))
-            s = torch.sparse.sampled_addmm(pattern, grad_out, f.t(), beta=0.0).values()
-            ws = pairs.weight.double() * s.double()
-            cum = torch.cumsum(ws, 0)
+            Mc = pairs.stop - pairs.start
+            index = pairs.order + pairs.start
+            local_features = _take(features, index)
+            pattern = _csr(pairs.crow, pairs.gauss, torch.zeros(P, dtype=dtype, device=device), (layout.n_pix, Mc))
+            s = torch.sparse.sampled_addmm(pattern, grad_out, local_features.t(), beta=0.0).values()
+            cum = torch.zeros(P + 1, dtype=torch.float64, device=device)
+            torch.cumsum(pairs.weight * s, 0, dtype=torch.float64, out=cum[1:])
             crow = pairs.crow.long()
-            ends = crow[1:] - 1
-            pixel_total = torch.where(crow[1:] > crow[:-1], cum[ends.clamp_min(0)], torch.zeros_like(later))
-            seg_base = torch.where(crow[:-1] > 0, cum[(crow[:-1] - 1).clamp_min(0)], torch.zeros_like(later))
-            pix = pairs.pixel.long()
-            behind = (pixel_total - seg_base + later)[pix] - (cum - seg_base[pix])
-            later += pixel_total - seg_base
+            row_end = _take(cum, crow[1:])
+            # behind_k: sum of w (G . f) over the pairs after k in its pixel, all chunks.
+            behind = _take(row_end + later, pairs.pixel) - cum[1:]
+            later += row_end - _take(cum, crow[:-1])
             alpha = pairs.alpha
-            trans = pairs.weight / alpha
-            g_alpha = trans * s - (behind / (1.0 - alpha.double())).to(dtype)
-            # gsplat passes no gradient through the 0.999 clamp.
-            v_sigma = torch.where(alpha < ALPHA_MAX, -alpha * g_alpha, torch.zeros((), dtype=dtype, device=device))
+            g_alpha = pairs.trans * s - behind.to(dtype) / (1.0 - alpha)
+            # v = dL/dsigma; gsplat passes no gradient through the 0.999 clamp, and dropped
+            # pairs have alpha 0.
+            v_sigma = (-alpha * g_alpha).masked_fill_(alpha >= ALPHA_MAX, 0.0)
 
-            gmaj = pairs.gauss_major
-            gcol = torch.empty(P, dtype=torch.int32, device=device)
-            gcol[gmaj] = pairs.pixel
-            gw = torch.empty(P, dtype=dtype, device=device)
-            gw[gmaj] = pairs.weight
-            gv = torch.empty(P, dtype=torch.float64, device=device)
-            gv[gmaj] = v_sigma.double()
-            g_features[start:stop] = _csr(pairs.gauss_crow, gcol, gw, (Mc, H * W)) @ grad_out
-            mom = _csr(pairs.gauss_crow, gcol, gv, (Mc, H * W)) @ pixel_moments  # [Mc, 6] float64
-            m0, mxs, mys, mxx, mxy, myy = mom.unbind(-1)
-            mx, my = means2d[start:stop, 0].double(), means2d[start:stop, 1].double()
-            a, b, c = conics[start:stop].double().unbind(-1)
-            # Moments of v_sigma times the offsets dx = mx - px, dy = my - py.
-            s_dx = mx * m0 - mxs
-            s_dy = my * m0 - mys
-            s_dxdx = mx * mx * m0 - 2 * mx * mxs + mxx
-            s_dxdy = mx * my * m0 - mx * mys - my * mxs + mxy
-            s_dydy = my * my * m0 - 2 * my * mys + myy
-            g_means2d[start:stop, 0] = (a * s_dx + b * s_dy).to(dtype)
-            g_means2d[start:stop, 1] = (b * s_dx + c * s_dy).to(dtype)
-            g_conics[start:stop, 0] = (0.5 * s_dxdx).to(dtype)
-            g_conics[start:stop, 1] = s_dxdy.to(dtype)
-            g_conics[start:stop, 2] = (0.5 * s_dydy).to(dtype)
-            g_opac[start:stop] = (-m0 / opac[start:stop].double()).to(dtype)
+            slot = pairs.gauss_slot
+            gw = torch.empty(P, dtype=dtype, device=device).index_copy_(0, slot, pairs.weight)
+            gv = torch.empty(P, dtype=torch.float64, device=device).index_copy_(0, slot, v_sigma.double())
+            g_local_features = _csr(pairs.gauss_crow, pairs.gauss_col, gw, (Mc, layout.n_pix)) @ grad_out
+            mom = _csr(pairs.gauss_crow, pairs.gauss_col, gv, (Mc, layout.n_pix)) @ moments  # [Mc, 6]
+            m0, m_x, m_y, m_xx, m_xy, m_yy = mom.unbind(-1)
+            mx, my = _take(means2d[:, 0], index).double(), _take(means2d[:, 1], index).double()
+            a, b, c = _take(conics, index).double().unbind(-1)
+            # Sums of v times the offsets dx = mx - px, dy = my - py and their products.
+            s_dx, s_dy = mx * m0 - m_x, my * m0 - m_y
+            s_dxdx = mx * mx * m0 - 2 * mx * m_x + m_xx
+            s_dxdy = mx * my * m0 - mx * m_y - my * m_x + m_xy
+            s_dydy = my * my * m0 - 2 * my * m_y + m_yy
+            g_features.index_copy_(0, index, g_local_features)
+            g_means2d.index_copy_(0, index, torch.stack([a * s_dx + b * s_dy, b * s_dx + c * s_dy], 1).to(dtype))
+            g_conics.index_copy_(0, index, torch.stack([0.5 * s_dxdx, s_dxdy, 0.5 * s_dydy], 1).to(dtype))
+            g_opac.index_copy_(0, index, (-m0 / _take(opac, index).double()).to(dtype))
         return g_means2d, g_conics, g_opac, g_features, None, None, None
 
 
-def rasterize_sorted(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
-                     height: int, width: int, lane_budget: int = DEFAULT_LANE_BUDGET) -> torch.Tensor:
+def rasterize_sorted(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor,
+                     features: torch.Tensor, height: int, width: int,
+                     pair_budget: int = DEFAULT_PAIR_BUDGET) -> torch.Tensor:
     """Blend visible, depth-sorted Gaussians into an image ``[H, W, C]`` (no background).
 
     Args:
         means2d: ``[M, 2]`` pixel ``(u, v)``, front to back.
-        conics: ``[M, 3]`` ``(a, b, c)`` inverse 2D covariances.
+        conics: ``[M, 3]`` ``(a, b, c)``, inverse 2D covariances (positive definite).
         opacities: ``[M]`` in ``[1/255, 1]``.
-        features: ``[M, C]``; a column of ones yields the accumulated alpha ``1 - T``.
-        lane_budget: candidate lanes per chunk, which bounds the working memory.
+        features: ``[M, C]``; a column of ones renders the alpha ``1 - T``.
+        pair_budget: candidate pairs per chunk, which bounds the working memory.
 
     Returns:
         ``[H, W, C]``, ``sum_k alpha_k T_k features_k`` per pixel; differentiable in all four.
     """
     if means2d.shape[0] == 0:
         return features.new_zeros(height, width, features.shape[1])
-    out = _BlendGaussians.apply(means2d.contiguous(), conics.contiguous(), opacities.contiguous(),
-                                features.contiguous(), int(height), int(width), int(lane_budget))
-    return out.reshape(height, width, features.shape[1])
+    return _BlendGaussians.apply(means2d.contiguous(), conics.contiguous(), opacities.contiguous(),
+                                 features.contiguous(), int(height), int(width), int(pair_budget))
