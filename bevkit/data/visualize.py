@@ -96,6 +96,12 @@ def draw_sample(sample: dict, protocol: Protocol, out_path, grid: BEVGrid | None
     out_path = Path(out_path)
     channels = list(sample.get("camera_channels") or CAMERAS)
     targets = sample["targets"]
+    if not targets:
+        raise ValueError("draw_sample got a sample without targets; build the dataset with at least one task")
+    shape = tuple(np.asarray(next(iter(targets.values()))["seg"]).shape[-2:])
+    if shape != grid.shape:
+        raise ValueError(f"the sample's targets are {shape[0]} x {shape[1]} cells but the grid is "
+                         f"{grid.shape[0]} x {grid.shape[1]}; pass draw_sample(..., grid=dataset.grid)")
     _, H, W = np.asarray(sample["images"][0]).shape
 
     fig = Figure(figsize=(16, 13.5), dpi=100, facecolor="white")

@@ -22,7 +22,7 @@ from bevkit.data import (
     resolve_split,
 )
 from bevkit.data.depth import project_points_to_depth
-from bevkit.geometry import project_points
+from bevkit.geometry import BEVGrid, project_points
 
 
 def make(world, split=None, **kwargs) -> NuScenesBEVDataset:
@@ -326,3 +326,26 @@ def test_pickles_without_the_devkit_and_works_in_workers(world, tmp_path):
     loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=1, collate_fn=collate_samples)
     batch = next(iter(loader))
     assert batch.images.shape == (2, 6, 3, 224, 480)
+
+
+# ----------------------------------------------------------------------------- the picture
+def test_draw_sample(world, tmp_path):
+    from PIL import Image
+
+    from bevkit.data.visualize import TASK_COLORS, bev_overlay, draw_sample
+
+    ds = make(world, tasks=TASKS, cache_dir=tmp_path, depth_source="lidar")
+    item = ds[0]
+    out = draw_sample(item, ds.protocol, tmp_path / "pics" / "sample.png")
+    with Image.open(out) as img:
+        assert img.format == "PNG" and img.size == (1600, 1350)
+    assert [p.name for p in out.parent.iterdir()] == ["sample.png"]  # no temporary left behind
+    # the overlay is the targets as they are (row 0 = front), each task in its colour
+    overlay = bev_overlay(item["targets"])
+    vehicle = (item["targets"]["vehicle"]["seg"][0] > 0) & item["targets"]["vehicle"]["valid"][0]
+    vehicle &= item["targets"]["pedestrian"]["seg"][0] == 0  # pedestrians are painted on top
+    assert vehicle.any()
+    painted = overlay[vehicle.numpy()]
+    np.testing.assert_allclose(painted, np.broadcast_to(TASK_COLORS["vehicle"], painted.shape))
+    with pytest.raises(ValueError, match="grid"):
+        draw_sample(item, ds.protocol, tmp_path / "x.png", grid=BEVGrid(resolution=0.25))
