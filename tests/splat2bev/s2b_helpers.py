@@ -53,3 +53,64 @@ def ground_depth(cameras: Cameras, max_depth: float = 60.0) -> tuple[torch.Tenso
     valid = (rays_ego[..., 2] < -1e-3) & (depth < max_depth)
     depth = torch.where(valid, depth, torch.zeros_like(depth))
     return depth.unsqueeze(2), valid.unsqueeze(2)
+
+
+#: A Splat2BEV config small enough for unit tests (2 cameras of 64 x 96).
+SMALL_CONFIG = dict(
+    feature_dim=8,
+    multiview_channels=16,
+    attention_heads=2,
+    attention_window=4,
+    cross_view_pool=4,
+    matching_channels=8,
+    num_depth_candidates=8,
+    monocular_preset="tiny",
+    monocular_input_scale=1.0,
+    monocular_channels=8,
+    unet_channels=[16, 16],
+)
+
+
+def small_batch(batch: int = 1, image_hw=(64, 96), cameras=(0, 5), grid=None, seed: int = 0):
+    """A Batch of random images over a ground plane: exact ground depth, empty vehicle targets."""
+    from bevkit.data.batch import Batch, TaskTargets
+    from bevkit.geometry import BEVGrid
+
+    grid = grid or BEVGrid()
+    gen = torch.Generator().manual_seed(seed)
+    cams = ring_cameras(batch, image_hw, cameras)
+    depth, valid = ground_depth(cams)
+    images = torch.rand(batch, len(cameras), 3, *image_hw, generator=gen)
+    X, Y = grid.shape
+    seg = torch.zeros(batch, 1, X, Y)
+    seg[:, :, X // 2 - 6 : X // 2 - 2, Y // 2 - 2 : Y // 2 + 2] = 1.0
+    targets = {
+        "vehicle": TaskTargets(
+            seg=seg,
+            visibility=(seg[:, 0] * 4).to(torch.uint8),
+            center=seg.clone(),
+            offset=torch.zeros(batch, 2, X, Y),
+            valid=torch.ones(batch, 1, X, Y, dtype=torch.bool),
+        )
+    }
+    return Batch(
+        images=images,
+        cameras=cams,
+        ego_pose=torch.eye(4).expand(batch, 4, 4).clone(),
+        targets=targets,
+        depth=depth,
+        depth_valid=valid,
+        sample_tokens=[f"s{i}" for i in range(batch)],
+    )
+
+
+def write_meta_checkpoint(path, preset: str = "tiny", seed: int = 0):
+    """A DINOv2 checkpoint in Meta's key layout from a randomly initialised timm model; returns the model."""
+    from bevkit.transforms.splat2bev.monocular import build_vit
+
+    torch.manual_seed(seed)
+    model = build_vit(preset)
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    state["mask_token"] = torch.zeros(1, model.embed_dim)
+    torch.save(state, path)
+    return model.eval()

@@ -1,0 +1,162 @@
+"""Splat2BEV in the full model: the three stages freeze what they should, the optimiser groups carry
+the configured learning rates, the reconstruction losses appear only in pre-training, and the
+ablation switches are plain config keys."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from s2b_helpers import SMALL_CONFIG, small_batch
+
+from bevkit.config import TrainConfig, build_config
+from bevkit.geometry import BEVGrid
+from bevkit.losses.bev import bev_loss
+from bevkit.train.stages import configure_stage, resolve_stages
+from bevkit.transforms.bev_model import build_bev_model
+from bevkit.transforms.registry import get_transform_class
+from bevkit.transforms.splat2bev import Splat2BEVConfig, Splat2BEVTransform
+
+GRID = BEVGrid(x_bounds=(-20.0, 20.0), y_bounds=(-20.0, 20.0))
+MONO = "view_transform.generator.monocular"
+
+
+@pytest.fixture(scope="module")
+def model():
+    with pytest.warns(UserWarning, match="distillation is OFF"):
+        m = build_bev_model(
+            "splat2bev",
+            dict(SMALL_CONFIG, joint_lr=3e-6),
+            backbone="tiny",
+            feature_channels=16,
+            bev_width=16,
+            tasks=["vehicle"],
+            grid=GRID,
+        )
+    return m
+
+
+def _stage(model, name):
+    return {s.name: s for s in model.view_transform.stages()}[name]
+
+
+def _lr_of_each_parameter(model, groups) -> dict[str, float]:
+    by_id = {id(p): g["lr"] for g in groups for p in g["params"]}
+    return {n: by_id[id(p)] for n, p in model.named_parameters() if id(p) in by_id}
+
+
+def test_registry_builds_splat2bev_and_the_stage_table():
+    assert get_transform_class("splat2bev") is Splat2BEVTransform
+    assert Splat2BEVTransform.needs_images
+    stages = Splat2BEVTransform(dict(SMALL_CONFIG, distill=False), in_channels=16, grid=GRID).stages()
+    assert [(s.name, s.objective, s.epochs) for s in stages] == [
+        ("pretrain", "transform", 2),
+        ("head", "bev", 2),
+        ("joint", "bev", 2),
+    ]
+    paper = build_config(["transform=splat2bev", "preset=paper"]).transform
+    assert (paper.pretrain_epochs, paper.head_epochs, paper.joint_epochs) == (10, 10, 20)
+    assert (paper.pretrain_lr, paper.monocular_lr, paper.head_lr, paper.joint_lr) == (2e-4, 2e-6, 2e-4, 2e-6)
+    assert (paper.loss_render, paper.loss_depth_l1, paper.loss_depth_silog, paper.loss_feat) == (
+        1.0,
+        0.2,
+        0.8,
+        0.1,
+    )
+
+
+def test_head_stage_freezes_the_generator_and_uses_its_lr(model):
+    batch = small_batch(grid=GRID)
+    stage = _stage(model, "head")
+    groups = configure_stage(model, stage)
+    assert {g["lr"] for g in groups} == {2e-4}
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert trainable and all(n.startswith(("bev_encoder.", "heads.")) for n in trainable)
+    model.zero_grad(set_to_none=True)
+    model.train()
+    out = model(batch)
+    assert out.transform.losses == {}  # no re-rendering outside pre-training
+    loss, _ = bev_loss(out.preds, batch.targets)
+    loss.backward()
+    for name, p in model.named_parameters():
+        if name.startswith(("backbone.", "view_transform.")):
+            assert p.grad is None, f"{name} got a gradient in the head stage"
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.bev_encoder.parameters())
+
+
+def test_pretrain_stage_groups_and_reconstruction_losses(model):
+    batch = small_batch(grid=GRID)
+    groups = configure_stage(model, _stage(model, "pretrain"))
+    lrs = _lr_of_each_parameter(model, groups)
+    assert lrs, "pretrain trains nothing"
+    for name, lr in lrs.items():
+        assert name.startswith(
+            ("backbone.", "view_transform.generator.", "view_transform.reconstruction_head.")
+        )
+        assert lr == (2e-6 if name.startswith(MONO + ".") else 2e-4), name
+    assert any(n.startswith(MONO + ".vit.") for n in lrs) and any(n.startswith("backbone.") for n in lrs)
+    assert not any(n.startswith(("bev_encoder.", "heads.")) for n in lrs)
+    model.zero_grad(set_to_none=True)
+    out = model(batch)
+    assert set(out.transform.losses) == {"recon/render", "recon/depth_l1", "recon/depth_silog"}
+    sum(out.transform.losses.values()).backward()
+    # The reconstruction losses reach the shared backbone through the U-Net input.
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.backbone.parameters())
+    assert any(
+        p.grad is not None and p.grad.abs().sum() > 0
+        for p in model.view_transform.generator.monocular.parameters()
+    )
+    with torch.no_grad():
+        assert model(batch).transform.losses == {}  # evaluation never re-renders
+
+
+def test_joint_stage_trains_everything_with_the_monocular_lr(model):
+    groups = configure_stage(model, _stage(model, "joint"))
+    lrs = _lr_of_each_parameter(model, groups)
+    for name, lr in lrs.items():
+        assert lr == (2e-6 if name.startswith(MONO + ".") else 3e-6), name
+    names = set(lrs)
+    for prefix in (
+        "backbone.",
+        "view_transform.generator.multiview.",
+        "view_transform.generator.unet.",
+        "bev_encoder.",
+        "heads.",
+    ):
+        assert any(n.startswith(prefix) for n in names), prefix
+    assert not any(n.startswith("view_transform.reconstruction_head.") for n in names)
+    batch = small_batch(grid=GRID)
+    model.zero_grad(set_to_none=True)
+    out = model(batch)
+    assert out.transform.losses == {}
+    loss, _ = bev_loss(out.preds, batch.targets)
+    loss.backward()  # L_BEV reaches the generator through the BEV splat
+    assert model.view_transform.generator.heads.feature.weight.grad.abs().sum() > 0
+    assert model.view_transform.generator.heads.depth.weight.grad.abs().sum() > 0
+
+
+def test_ablation_switches_are_plain_config_keys():
+    for height in ("0", "3", "5"):
+        cfg = build_config(["transform=splat2bev", f"transform.bev_camera_height={height}"])
+        assert cfg.transform.bev_camera_height == float(height)
+    cfg = build_config(["transform=splat2bev", "transform.distill=false", "train.stages=[pretrain,joint]"])
+    assert cfg.transform.distill is False
+    vt = Splat2BEVTransform(cfg.transform, in_channels=16, grid=GRID)
+    chosen = resolve_stages(vt.stages(), cfg.train)
+    assert [s.name for s in chosen] == ["pretrain", "joint"]
+    assert [s.name for s in resolve_stages(vt.stages(), TrainConfig())] == ["pretrain", "head", "joint"]
+    with pytest.raises(ValueError, match="reconstruction must be one of"):
+        Splat2BEVConfig(reconstruction="sometimes")
+    with pytest.raises(ValueError, match="divisible by 8"):
+        vt2 = Splat2BEVTransform(dict(SMALL_CONFIG, distill=False), in_channels=16, grid=GRID)
+        batch = small_batch(image_hw=(60, 90), grid=GRID)
+        from bevkit.transforms.base import TransformInputs
+
+        vt2(
+            TransformInputs(
+                features=torch.zeros(1, 2, 16, 8, 12),
+                cameras=batch.cameras.scaled(8),
+                image_cameras=batch.cameras,
+                grid=GRID,
+                images=batch.images,
+            )
+        )
