@@ -35,6 +35,8 @@ MARGIN_M = 100.0
 LINE_NODE_SPACING_M = 2.0
 # Objects never closer than this to the ego path are left out.
 RELEVANT_RANGE_M = 130.0
+# Pedestrians walk on cross-street walkways up to this far from the main road.
+PEDESTRIAN_REACH_M = 30.0
 # Width of a parking strip along the kerb.
 PARKING_STRIP_M = 2.6
 
@@ -437,14 +439,18 @@ def build_layout(rng: np.random.Generator, num_samples: int, location: str) -> S
         for v_edge, out in ((edge_l, 1.0), (edge_r, -1.0)):
             vlo, vhi = sorted((v_edge, v_edge + out * walk_w))
             b.add_polygon("walkway", _rect(a, c, vlo, vhi))
-            walk_strips.append((np.array([a, v_edge]), np.array([1.0, 0.0]), np.array([0.0, out]), c - a))
+            walk_strips.append(
+                (np.array([a, v_edge]), np.array([1.0, 0.0]), np.array([0.0, out]), c - a, (0.0, c - a))
+            )
     for u_c, hc, _ in cross:
         for u_edge, out in ((u_c - hc, -1.0), (u_c + hc, 1.0)):
             ulo, uhi = sorted((u_edge, u_edge + out * walk_w))
             for v0, v1 in ((edge_l + walk_w, v_max), (v_min, edge_r - walk_w)):
                 b.add_polygon("walkway", _rect(ulo, uhi, v0, v1))
+                # Pedestrians on cross streets stay near the main road (PEDESTRIAN_REACH_M).
+                near = (0.0, PEDESTRIAN_REACH_M) if v0 > 0 else (v1 - v0 - PEDESTRIAN_REACH_M, v1 - v0)
                 walk_strips.append(
-                    (np.array([u_edge, v0]), np.array([0.0, 1.0]), np.array([out, 0.0]), v1 - v0)
+                    (np.array([u_edge, v0]), np.array([0.0, 1.0]), np.array([out, 0.0]), v1 - v0, near)
                 )
     # Walkways belong to nobody's traffic: reserve the roads' kerbs for pedestrians and poles.
 
@@ -627,7 +633,7 @@ def _place_parking_strips(
                     continue  # too wide for the strip: draw another
                 if u + l > c:
                     break
-                if rng.random() < 0.75:
+                if rng.random() < 0.5:
                     # Inner edge of the box at least 5 cm outside the lanes, outer edge inside the strip.
                     v_in = half_lanes + 0.05
                     off = v_in + w / 2 + float(rng.uniform(0.0, max(0.0, width - w - 0.1)))
@@ -723,7 +729,7 @@ def _place_carpark(b: _Builder, u0: float, u1: float, v_edge: float, side: float
         while u + bay_w <= u1 - 1.0 + 1e-6:
             lo, hi = sorted((v_near, v_far))
             b.paint.append(("white", _rect(u - 0.06, u + 0.06, lo, hi)))
-            if rng.random() < 0.72:
+            if rng.random() < 0.55:
                 cat = _choice(rng, {"vehicle.car": 0.92, "vehicle.motorcycle": 0.04, "vehicle.bicycle": 0.04})
                 size, parts = make_vehicle(cat, rng, with_rider=False)
                 w, l, h = size
@@ -757,24 +763,24 @@ def _place_pedestrians(b: _Builder, strips, walk_w, cross, edge_l, edge_r, zebra
     rng = b.rng
     T = b.duration
     # Pedestrians keep to two walking lines per walkway; poles and trees stand outside them.
-    for origin, along, outward, length in strips:
-        if length < 4.0:
+    for origin, along, outward, _length, (s_lo, s_hi) in strips:
+        if s_hi - s_lo < 4.0:
             continue
         for lane_i, frac in enumerate((0.3, 0.58)):
             direction = 1.0 if lane_i == 0 else -1.0
-            if rng.random() < 0.15:
+            if rng.random() < 0.3:
                 continue
             standing = rng.random() < 0.2
             speed = 0.0 if standing else float(rng.uniform(0.9, 1.6))
             travel = speed * T
             heading = math.atan2(along[1] * direction, along[0] * direction)
-            s = float(rng.uniform(0.5, 10.0))
-            while s < length - 0.5:
+            s = s_lo + float(rng.uniform(0.5, 10.0))
+            while s < s_hi - 0.5:
                 cat = _choice(rng, PEDESTRIANS)
                 size, parts = make_pedestrian(cat, rng)
                 start_s = s if direction > 0 else s + travel
                 end_s = start_s + direction * travel
-                if min(start_s, end_s) < 0.5 or max(start_s, end_s) > length - 0.5:
+                if min(start_s, end_s) < s_lo + 0.5 or max(start_s, end_s) > s_hi - 0.5:
                     s += 3.0
                     continue
                 pos = origin + along * start_s + outward * frac * walk_w
@@ -784,7 +790,7 @@ def _place_pedestrians(b: _Builder, strips, walk_w, cross, edge_l, edge_r, zebra
                         cat, size, parts, (float(pos[0]), float(pos[1])), heading, speed, math.inf, attr
                     )
                 )
-                s += travel + max(size[1], 0.8) + float(rng.uniform(1.5, 30.0))
+                s += travel + max(size[1], 0.8) + float(rng.uniform(3.0, 40.0))
     # Pedestrians on the zebra crossings of the cross roads (traffic there waits at the stop line).
     for u_c, hc, _ in cross:
         for arm_sign, v_edge in ((1.0, edge_l), (-1.0, edge_r)):
@@ -814,7 +820,7 @@ def _place_distractors(b: _Builder, blocks, carparks, strips, walk_w, edge_l, ed
     """Unannotated poles, trees, bushes and buildings (some below, some above 3 m)."""
     rng = b.rng
     ego_lo, ego_hi = -95.0, travel + 95.0
-    for origin, along, outward, length in strips:
+    for origin, along, outward, length, _ in strips:
         # Lamp posts and sign posts at the kerb, trees at the back of the walkway.
         s = float(rng.uniform(2.0, 12.0))
         while s < length - 1.0:

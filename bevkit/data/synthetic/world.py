@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import os
 import shutil
-from dataclasses import asdict, dataclass
+import warnings
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -498,13 +500,24 @@ def _generate_scene(config: WorldConfig, index: int, root: Path, shared: dict, p
             "description": spec.placed.description,
         }
     )
-    return {
-        "records": rec,
-        "location": spec.location,
-        "log_token": log_tok,
-        "placed": spec.placed,
-        "map_seed": [config.seed, index, 4],
-    }
+    # Only the map geometry travels back from a worker process.
+    map_only = replace(spec.placed, objects=[], paint=[], lanes=[])
+    return {"records": rec, "location": spec.location, "log_token": log_tok, "placed": map_only}
+
+
+def _scene_job(job: tuple[WorldConfig, int, str]) -> dict:
+    """One scene in a worker process (spawned: it shares nothing but its arguments)."""
+    config, index, root = job
+    cv2.setNumThreads(1)
+    shared, _ = _shared_tables(config)
+    return _generate_scene(config, index, Path(root), shared)
+
+
+def _default_workers(config: WorldConfig) -> int:
+    total = config.num_scenes * config.samples_per_scene
+    if total < 24:  # starting processes costs more than it saves
+        return 1
+    return max(1, min(os.cpu_count() or 1, config.num_scenes, 8))
 
 
 def _shared_tables(config: WorldConfig) -> tuple[dict, dict]:
@@ -531,7 +544,33 @@ def _dump_json(path: Path, obj) -> None:
         json.dump(obj, f, indent=1)
 
 
-def _write_world(config: WorldConfig, root: Path, progress: bool) -> None:
+def _scene_results(config: WorldConfig, root: Path, shared: dict, workers: int, bar) -> list[dict]:
+    """Per-scene outputs in scene order (so the tables do not depend on ``workers``)."""
+    if workers > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        jobs = [(config, index, str(root)) for index in range(config.num_scenes)]
+        try:
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                results = []
+                for out in pool.map(_scene_job, jobs):
+                    bar.update(config.samples_per_scene)
+                    results.append(out)
+                return results
+        except BrokenProcessPool:
+            # A worker died (e.g. it re-ran a script without a __main__ guard): render here instead.
+            warnings.warn(
+                "synthetic world: worker processes failed; generating in this process", stacklevel=3
+            )
+            bar.reset()
+    return [
+        _generate_scene(config, index, root, shared, progress_cb=bar.update)
+        for index in range(config.num_scenes)
+    ]
+
+
+def _write_world(config: WorldConfig, root: Path, progress: bool, workers: int) -> None:
     from tqdm import tqdm
 
     shared, tables = _shared_tables(config)
@@ -550,8 +589,7 @@ def _write_world(config: WorldConfig, root: Path, progress: bool) -> None:
     builders: dict[str, MapExpansionBuilder] = {}
     total = config.num_scenes * config.samples_per_scene
     with tqdm(total=total, desc="synthetic world", unit="sample", disable=not progress, leave=False) as bar:
-        for index in range(config.num_scenes):
-            out = _generate_scene(config, index, root, shared, progress_cb=bar.update)
+        for out in _scene_results(config, root, shared, workers, bar):
             for k, rows in out["records"].items():
                 tables[k].extend(rows)
             loc = out["location"]
@@ -601,6 +639,7 @@ def generate_world(
     sweeps_per_sample: int = 1,
     progress: bool = True,
     overwrite: bool = False,
+    workers: int | None = None,
 ) -> Path:
     """Write a complete synthetic world in the nuScenes format under ``out_dir``.
 
@@ -617,6 +656,8 @@ def generate_world(
         sweeps_per_sample: non-keyframe lidar sweeps between two keyframes.
         progress: show a tqdm progress bar on stderr.
         overwrite: replace an existing non-empty ``out_dir``.
+        workers: processes that render scenes in parallel; None picks up to the CPU count
+            (one for tiny worlds). The files do not depend on it.
 
     Returns:
         ``out_dir`` as an absolute :class:`~pathlib.Path`.
@@ -636,6 +677,9 @@ def generate_world(
         sweeps_per_sample,
     )
     config.validate()
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"synthetic world: workers must be a positive integer or None, got {workers!r}")
+    workers = _default_workers(config) if workers is None else workers
     out = Path(out_dir).expanduser().absolute()
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise FileExistsError(
@@ -647,7 +691,7 @@ def generate_world(
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        _write_world(config, tmp, progress)
+        _write_world(config, tmp, progress, workers)
         old = None
         if out.exists():
             if out.is_dir() and any(out.iterdir()):
