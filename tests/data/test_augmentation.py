@@ -29,9 +29,13 @@ def project(K: np.ndarray, p_cam: np.ndarray) -> np.ndarray:
 def blob_image(uv: np.ndarray, hw=SOURCE_HW, sigma: float = 9.0) -> np.ndarray:
     """A bright Gaussian dot centred at continuous ``uv`` (pixel centres at +0.5) on a dark image."""
     H, W = hw
-    v, u = np.mgrid[0:H, 0:W] + 0.5
+    img = np.full((H, W, 3), 20, np.uint8)
+    r = int(6 * sigma)  # beyond 6 sigma the dot rounds to the background anyway
+    u0, v0 = max(int(uv[0]) - r, 0), max(int(uv[1]) - r, 0)
+    v, u = np.mgrid[v0:min(int(uv[1]) + r, H), u0:min(int(uv[0]) + r, W)] + 0.5
     g = np.exp(-((u - uv[0]) ** 2 + (v - uv[1]) ** 2) / (2 * sigma ** 2))
-    return np.repeat((20 + 230 * g)[..., None], 3, axis=2).round().astype(np.uint8)
+    img[v0:v0 + g.shape[0], u0:u0 + g.shape[1]] = np.round(20 + 230 * g)[..., None].astype(np.uint8)
+    return img
 
 
 def find_blob(img: np.ndarray) -> np.ndarray:
