@@ -40,7 +40,7 @@ _HEADLINE_VIS = {"vehicle": 1, "pedestrian": 2}
 
 
 def headline_visibility(task: str) -> int:
-    """The ``min_visibility`` a task's headline number uses: 2 for pedestrian and other objects, 1 otherwise."""
+    """The ``min_visibility`` of a task's headline number: 1 for vehicle and map layers, else 2."""
     if task in _HEADLINE_VIS:
         return _HEADLINE_VIS[task]
     return 1 if task in MAP_TASKS else 2
@@ -111,7 +111,7 @@ def save_preview(
 
 
 def load_preview(path: str | Path) -> dict:
-    """Read a preview file: ``{"sample_tokens", "camera_names", "images", "tasks", "grid", "targets", "probs"}``."""
+    """A preview as ``{"sample_tokens", "camera_names", "images", "tasks", "grid", "targets", "probs"}``."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"preview {path} does not exist; re-run bevkit eval with preview samples")
@@ -135,7 +135,7 @@ def load_preview(path: str | Path) -> dict:
 
 # ----------------------------------------------------------------------------- predictions
 def _camera_mosaic(images: np.ndarray, camera_names: list[str]) -> np.ndarray:
-    """``[N, h, w, 3]`` -> ``[2h, 3w, 3]``: front-left, front, front-right over back-left, back, back-right."""
+    """``[N, h, w, 3]`` -> ``[2h, 3w, 3]``: FL, F, FR over back-left, back, back-right."""
     _, h, w, _ = images.shape
     mosaic = np.zeros((2 * h, 3 * w, 3), np.uint8)
     for r, row in enumerate(CAMERA_LAYOUT):

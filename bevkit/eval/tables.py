@@ -496,6 +496,7 @@ def build_task_table(
     allow_mixed_protocols: bool = False,
     missing_hint: str | None = None,
     reported_rows: list[ReportedResult] | None = None,
+    cost_size=None,
 ) -> Table:
     """The paper's table for one task: IoU columns per visibility setting and size, then cost columns.
 
@@ -507,13 +508,14 @@ def build_task_table(
         reported: add the published nuScenes numbers as a separate, labelled block.
         allow_mixed_protocols: footnote instead of refusing results of different protocols in a column.
         missing_hint: a line added under the notes when a cell is empty (e.g. how to fill it).
+        cost_size: the input size of the parameter, latency and memory columns (default: the first size).
     """
     sizes = [tuple(int(v) for v in s) for s in sizes]
     if not sizes:
         raise ValueError("build_task_table needs at least one input size, e.g. [(224, 480)]")
     vis = TASK_VISIBILITIES.get(task, (1,) if task in MAP_TASKS else (1, 2))
     iou_cols = _iou_columns(task, sizes, vis)
-    columns = iou_cols + _cost_columns(task, sizes[0])
+    columns = iou_cols + _cost_columns(task, tuple(cost_size) if cost_size is not None else sizes[0])
     notes = _Notes()
     rows = _fill_rows(columns, sources, notes, allow_mixed_protocols, task)
     all_results = [r for s in sources for r in s.results]
@@ -550,8 +552,12 @@ def build_paper_tables(
     reported: bool = False,
     allow_mixed_protocols: bool = False,
     missing_hint: str | None = None,
+    cost_size=None,
 ) -> list[Table]:
-    """One table per task from ``results`` (rows grouped by ``result["transform"]`` unless ``rows``)."""
+    """One table per task from ``results`` (rows grouped by ``result["transform"]`` unless ``rows``).
+
+    The arguments are those of :func:`build_task_table`.
+    """
     if rows is None:
         grouped: dict[str, list[dict]] = {}
         for r in results:
@@ -567,6 +573,7 @@ def build_paper_tables(
             allow_mixed_protocols=allow_mixed_protocols,
             missing_hint=missing_hint,
             reported_rows=reported_src,
+            cost_size=cost_size,
         )
         for t in tasks
     ]

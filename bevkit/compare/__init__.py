@@ -1,0 +1,40 @@
+"""``bevkit compare``: the grid of runs, reusing or producing results, then the paper's tables.
+
+One layer above ``train`` and ``eval``: it trains with :mod:`bevkit.train`, evaluates with
+:mod:`bevkit.eval.evaluate` and renders with :mod:`bevkit.eval.tables` and
+:mod:`bevkit.eval.plots`. It parses no arguments and prints nothing but progress (stderr).
+"""
+
+from .grid import (
+    ABLATIONS,
+    DEFAULT_TRANSFORMS,
+    PAPER_SIZES,
+    AblationVariant,
+    CompareError,
+    RunSpec,
+    ablation_grid,
+    build_grid,
+    check_grid_tasks,
+    parse_names,
+    parse_sizes,
+)
+from .runner import CompareResult, GridRun, render_outputs, run_compare, run_grid
+
+__all__ = [
+    "ABLATIONS",
+    "DEFAULT_TRANSFORMS",
+    "PAPER_SIZES",
+    "AblationVariant",
+    "CompareError",
+    "CompareResult",
+    "GridRun",
+    "RunSpec",
+    "ablation_grid",
+    "build_grid",
+    "check_grid_tasks",
+    "parse_names",
+    "parse_sizes",
+    "render_outputs",
+    "run_compare",
+    "run_grid",
+]

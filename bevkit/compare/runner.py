@@ -1,0 +1,482 @@
+"""``bevkit compare``: run the grid, reusing results of the same protocol and config, then render.
+
+For each :class:`~bevkit.compare.grid.RunSpec` the runner looks up the result file its
+config names (:func:`bevkit.eval.results.result_path`). If it exists, the result is reused;
+otherwise the run is trained (resuming a partial run in its run folder) and its checkpoint
+evaluated. The tables and pictures are then built from the result files alone.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bevkit.config import build_config, config_to_dict
+from bevkit.eval.results import ResultError, load_result, result_path, run_key, write_json_atomic
+
+from .grid import (
+    PAPER_SIZES,
+    CompareError,
+    RunSpec,
+    ablation_grid,
+    build_grid,
+    check_grid_tasks,
+    parse_names,
+    parse_sizes,
+)
+
+__all__ = ["CompareResult", "GridRun", "run_compare", "run_grid", "render_outputs"]
+
+
+@dataclass
+class GridRun:
+    """One grid cell after the run: its spec, its result and what was done to get it."""
+
+    spec: RunSpec
+    result: dict
+    result_path: Path
+    action: str  # "reused", "evaluated" (checkpoint existed) or "trained"
+    seconds: float = 0.0
+
+
+@dataclass
+class CompareResult:
+    """What :func:`run_compare` returns. ``terminal`` is the text for the CLI to print."""
+
+    runs: list[GridRun]
+    tables: list
+    terminal: str
+    files: dict[str, Path] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def results(self) -> list[dict]:
+        return [r.result for r in self.runs]
+
+
+def _write_text_atomic(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _spec_config(spec: RunSpec, runs_dir: Path, progress_inside: bool):
+    cfg = build_config(list(spec.overrides))
+    d = config_to_dict(cfg)
+    h, w = spec.input_size
+    run_dir = runs_dir / f"{spec.transform}-{h}x{w}-{run_key(d, 'train')}"
+    cfg = build_config(
+        [
+            *spec.overrides,
+            f"train.out_dir={run_dir}",
+            f"train.progress={'true' if progress_inside else 'false'}",
+        ]
+    )
+    return cfg, run_dir
+
+
+def _checkpoint_file(run_dir: Path, which: str) -> Path:
+    ckpts = run_dir / "checkpoints"
+    return ckpts / "last.pt" if which == "final" else ckpts / f"stage-{which}.pt"
+
+
+def _step(run_dir: Path) -> int | None:
+    path = run_dir / "checkpoints" / "last.pt"
+    if not path.is_file():
+        return None
+    from bevkit.eval.evaluate import read_checkpoint
+
+    try:
+        return int(read_checkpoint(path)["step"])
+    except ValueError:
+        return None
+
+
+def _finished(path: Path, which: str) -> bool:
+    if not path.is_file():
+        return False
+    from bevkit.eval.evaluate import read_checkpoint
+
+    try:
+        ckpt = read_checkpoint(path)
+    except ValueError:
+        return False
+    return bool(ckpt["finished_stage"]) and (which == "final" or ckpt["stage"] == which)
+
+
+def _preflight(specs: list[RunSpec], runs_dir: Path) -> list:
+    """Build every config and check the data has targets for every task, before training anything."""
+    configs = [_spec_config(s, runs_dir, False) for s in specs]
+    from bevkit.train.trainer import build_dataset, resolve_data_root
+
+    seen = set()
+    for (cfg, _), spec in zip(configs, specs, strict=True):
+        key = (cfg.data.root, cfg.data.version, cfg.data.val_split, spec.tasks)
+        if key in seen:
+            continue
+        seen.add(key)
+        root, version = resolve_data_root(cfg, progress=True)
+        dataset = build_dataset(cfg, cfg.data.val_split, train=False, root=root, version=version)
+        if len(dataset) == 0:
+            raise CompareError(f"validation split {cfg.data.val_split!r} of {root} has no samples")
+        have = set(dataset[0]["targets"])
+        lacking = [t for t in spec.tasks if t not in have]
+        if lacking:
+            raise CompareError(
+                f"the dataset at {root} has no targets for task(s) {lacking}; choose --tasks among "
+                f"{sorted(have)}"
+            )
+    return configs
+
+
+def run_grid(
+    specs: list[RunSpec],
+    *,
+    results_dir="results",
+    runs_dir="runs/compare",
+    retrain: bool = False,
+    warmup: int = 3,
+    runs: int = 10,
+    measure_memory: bool = True,
+    preview_samples: int = 3,
+    progress: bool = True,
+    log=None,
+) -> list[GridRun]:
+    """Reuse, evaluate or train every spec, with one progress bar over the grid."""
+    from bevkit.eval.evaluate import evaluate_checkpoint
+    from bevkit.train.trainer import Trainer
+
+    results_dir, runs_dir = Path(results_dir), Path(runs_dir)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(specs), desc="compare", unit="run", file=sys.stderr, dynamic_ncols=True)
+
+    def say(msg: str) -> None:
+        if log is not None:
+            log(msg)
+        elif bar is not None:
+            bar.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr, flush=True)
+
+    configs = _preflight(specs, runs_dir)
+    done: dict[Path, GridRun] = {}
+    out: list[GridRun] = []
+    try:
+        for spec, (cfg, run_dir) in zip(specs, configs, strict=True):
+            t0 = time.time()
+            h, w = spec.input_size
+            name = f"{spec.label} {h}x{w}" + (f" [{','.join(spec.tasks)}]" if len(spec.tasks) == 1 else "")
+            if bar is not None:
+                bar.set_postfix_str(name)
+            tag = "final" if spec.checkpoint == "final" else spec.checkpoint
+            path = result_path(results_dir, config_to_dict(cfg), tag)
+            if path in done:  # the same run and checkpoint twice (e.g. height 3 m = full)
+                out.append(GridRun(spec, done[path].result, path, "reused"))
+            elif path.is_file() and not retrain:
+                try:
+                    out.append(GridRun(spec, load_result(path), path, "reused"))
+                    say(f"bevkit compare: {name}: reusing {path}")
+                except ResultError as e:
+                    raise CompareError(f"{e}; delete it or pass --retrain") from None
+            else:
+                ckpt = _checkpoint_file(run_dir, spec.checkpoint)
+                action = "evaluated"
+                if retrain or spec.checkpoint == "final" or not _finished(ckpt, spec.checkpoint):
+                    # A finished run resumes to a no-op, a partial one resumes where it stopped.
+                    overrides = [*spec.overrides, f"train.out_dir={run_dir}", "train.progress=false"]
+                    cfg = build_config(overrides + (["train.resume=never"] if retrain else []))
+                    before = _step(run_dir)
+                    say(f"bevkit compare: {name}: training in {run_dir}")
+                    trained = Trainer(cfg, log=say).fit()
+                    action = "trained" if retrain or trained.steps != before else "evaluated"
+                if not _finished(ckpt, spec.checkpoint):
+                    raise CompareError(
+                        f"run {run_dir} ended without a finished {spec.checkpoint!r} checkpoint "
+                        f"at {ckpt}; does {spec.transform} have that stage?"
+                    )
+                say(f"bevkit compare: {name}: evaluating {ckpt}")
+                ev = evaluate_checkpoint(
+                    ckpt,
+                    results_dir=results_dir,
+                    warmup=warmup,
+                    runs=runs,
+                    measure_memory=measure_memory,
+                    preview_samples=preview_samples,
+                    progress=False,
+                    log=say,
+                )
+                if ev.path != path:  # the checkpoint is not what the spec expected (e.g. another stage list)
+                    say(f"bevkit compare: {name}: result written to {ev.path} (expected {path})")
+                out.append(GridRun(spec, ev.result, ev.path, action, time.time() - t0))
+            done.setdefault(out[-1].result_path, out[-1])
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
+
+
+def _preview_rows(runs: list[GridRun], size) -> list[tuple[str, dict]]:
+    from bevkit.eval.plots import load_preview
+
+    rows, seen = [], set()
+    for r in runs:
+        if tuple(r.spec.input_size) != tuple(size) or not r.result.get("preview") or r.spec.label in seen:
+            continue
+        p = r.result_path.parent / r.result["preview"]
+        if p.is_file():
+            rows.append((r.spec.label, load_preview(p)))
+            seen.add(r.spec.label)
+    return rows
+
+
+def render_outputs(
+    tables: list,
+    out_dir: str | Path,
+    *,
+    runs: list[GridRun] | None = None,
+    tasks=(),
+    size=(224, 480),
+    pictures: bool = True,
+    max_samples: int = 3,
+    manifest: dict | None = None,
+    log=None,
+) -> dict[str, Path]:
+    """Write ``tables.{txt,md,csv,tex}`` and the pictures to ``out_dir``; returns ``{name: path}``."""
+    from bevkit.eval.tables import render_all
+
+    out_dir = Path(out_dir)
+    files = {}
+    for ext, text in render_all(tables).items():
+        files[f"tables.{ext}"] = _write_text_atomic(out_dir / f"tables.{ext}", text)
+    if pictures and runs:
+        from bevkit.eval.plots import plot_iou_bars, plot_iou_vs_latency, plot_predictions
+
+        rows, seen = [], set()
+        for r in runs:
+            if tuple(r.spec.input_size) == tuple(size) and r.spec.label not in seen:
+                rows.append((r.spec.label, r.result))
+                seen.add(r.spec.label)
+        if rows and len({len(r.spec.tasks) for r in runs}) == 1 and len(runs[0].spec.tasks) == len(tasks):
+            files["iou_bars.png"] = plot_iou_bars(
+                rows, tasks, out_dir / "iou_bars.png", title=f"IoU per task at {size[0]}x{size[1]}"
+            )
+            files["iou_vs_latency.png"] = plot_iou_vs_latency(rows, tasks, out_dir / "iou_vs_latency.png")
+        previews = _preview_rows(runs, size)
+        if previews:
+            try:
+                files["predictions.png"] = plot_predictions(
+                    previews, out_dir / "predictions.png", max_samples=max_samples
+                )
+            except ValueError as e:  # e.g. rows evaluated on different samples
+                if log is not None:
+                    log(f"bevkit compare: no prediction picture: {e}")
+    if manifest is not None:
+        files["compare.json"] = write_json_atomic(out_dir / "compare.json", manifest)
+    return files
+
+
+def run_compare(
+    tasks="vehicle,pedestrian,lane",
+    transforms=("lss", "simplebev", "splat2bev"),
+    *,
+    sizes=((224, 480),),
+    preset: str = "cpu",
+    epochs: int | None = None,
+    max_steps_per_epoch: int | None = None,
+    overrides=(),
+    ablation: str | None = None,
+    per_task: bool = False,
+    include=(),
+    results_dir="results",
+    runs_dir="runs/compare",
+    out_dir=None,
+    reported: bool = False,
+    allow_mixed_protocols: bool = False,
+    retrain: bool = False,
+    warmup: int = 3,
+    runs: int = 10,
+    measure_memory: bool = True,
+    preview_samples: int = 3,
+    pictures: bool = True,
+    progress: bool = True,
+    log=None,
+) -> CompareResult:
+    """Train-or-reuse every transform on one budget, evaluate, and render the paper's tables.
+
+    Args:
+        tasks: e.g. ``"vehicle,ped,lane"``.
+        transforms: registry names, plugins included (ignored with ``ablation``).
+        sizes: input sizes; the vehicle table always shows the paper's 224x480 and 448x800
+            columns, "-" (with the reason) where a size was not run.
+        preset, epochs, max_steps_per_epoch, overrides: the shared budget and ``KEY=VALUE`` items.
+        ablation: a transform name (``"splat2bev"``) to run its ablations instead.
+        per_task: one model per task instead of one multi-head model per transform.
+        include: extra result JSON files to show as rows (labelled by their transform); they
+            pass the same protocol guard.
+        results_dir: where results are looked up and written.
+        runs_dir: where training runs go (one folder per run; partial runs resume).
+        out_dir: tables and pictures (default ``<results_dir>/compare`` or ``.../ablation-<name>``).
+        reported: add the published nuScenes numbers as a separate, labelled block.
+        allow_mixed_protocols: footnote, instead of refusing, results of different protocols in a column.
+        retrain: train and evaluate again even when a result or checkpoint exists.
+        warmup, runs, measure_memory, preview_samples: evaluation settings.
+        pictures: write the pictures next to the tables.
+        progress: a progress bar over the grid (the trainer's own bars are off).
+    """
+    from bevkit.eval.tables import AblationRow, RowSource, build_ablation_tables, build_paper_tables
+
+    t0 = time.time()
+    sizes = parse_sizes(sizes)
+    if ablation:
+        specs = ablation_grid(
+            ablation,
+            tasks,
+            sizes[0],
+            preset=preset,
+            epochs=epochs,
+            max_steps_per_epoch=max_steps_per_epoch,
+            overrides=overrides,
+        )
+    elif parse_names(transforms):
+        specs = build_grid(
+            tasks,
+            transforms,
+            sizes,
+            preset=preset,
+            epochs=epochs,
+            max_steps_per_epoch=max_steps_per_epoch,
+            overrides=overrides,
+            per_task=per_task,
+        )
+    else:
+        specs = []
+    task_list = list(check_grid_tasks(tasks))
+    extra = [load_result(p) for p in include or ()]
+    if not specs and not extra:
+        raise CompareError("nothing to compare: give --transforms, --ablation or result files to include")
+    grid_runs = (
+        run_grid(
+            specs,
+            results_dir=results_dir,
+            runs_dir=runs_dir,
+            retrain=retrain,
+            warmup=warmup,
+            runs=runs,
+            measure_memory=measure_memory,
+            preview_samples=preview_samples,
+            progress=progress,
+            log=log,
+        )
+        if specs
+        else []
+    )
+
+    if ablation:
+        rows = [AblationRow(r.spec.variant, [r.result]) for r in grid_runs]
+        tables = build_ablation_tables(
+            rows,
+            tasks=task_list,
+            size=sizes[0],
+            reported=reported,
+            allow_mixed_protocols=allow_mixed_protocols,
+        )
+    else:
+        sources: dict[str, list[dict]] = {}
+        for r in grid_runs:
+            sources.setdefault(r.spec.label, []).append(r.result)
+        for r in extra:
+            label = (
+                r["transform"]
+                if r["transform"] not in sources
+                else f"{r['transform']} ({Path(r['path']).name})"
+            )
+            sources.setdefault(label, []).append(r)
+        row_sources = [RowSource(label, rs) for label, rs in sources.items()]
+        tables = []
+        for task in task_list:
+            # The paper's layout: vehicle at 224x480 and 448x800, the other tasks at 224x480.
+            paper = PAPER_SIZES if task == "vehicle" else PAPER_SIZES[:1]
+            task_sizes = list(sizes) + [s for s in paper if s not in sizes]
+            hint = None
+            if len(task_sizes) > len(sizes):
+                wanted = ",".join(f"{h}x{w}" for h, w in task_sizes)
+                hint = (
+                    f"to fill the empty columns, add the input size(s): bevkit compare --sizes {wanted} "
+                    "(one more run per transform and size)"
+                )
+            tables += build_paper_tables(
+                [],
+                tasks=[task],
+                sizes=task_sizes,
+                rows=row_sources,
+                reported=reported,
+                allow_mixed_protocols=allow_mixed_protocols,
+                missing_hint=hint,
+                cost_size=sizes[0],
+            )
+    if out_dir is None:
+        out_dir = Path(results_dir) / (f"ablation-{ablation}" if ablation else "compare")
+    seconds = time.time() - t0
+    manifest = {
+        "command": {
+            "tasks": task_list,
+            "transforms": parse_names(transforms) if not ablation else [ablation],
+            "ablation": ablation,
+            "sizes": [list(s) for s in sizes],
+            "preset": preset,
+            "epochs": epochs,
+            "max_steps_per_epoch": max_steps_per_epoch,
+            "overrides": list(overrides),
+            "per_task": per_task,
+            "reported": reported,
+            "allow_mixed_protocols": allow_mixed_protocols,
+        },
+        "runs": [
+            {
+                "label": r.spec.label,
+                "transform": r.spec.transform,
+                "variant": r.spec.variant,
+                "input_size": list(r.spec.input_size),
+                "tasks": list(r.spec.tasks),
+                "action": r.action,
+                "seconds": round(r.seconds, 1),
+                "result": str(r.result_path),
+            }
+            for r in grid_runs
+        ],
+        "included": [str(r.get("path")) for r in extra],
+        "wall_seconds": round(seconds, 1),
+    }
+    files = render_outputs(
+        tables,
+        out_dir,
+        runs=grid_runs,
+        tasks=task_list,
+        size=sizes[0],
+        pictures=pictures,
+        max_samples=max(1, preview_samples),
+        manifest=manifest,
+        log=log,
+    )
+    from bevkit.eval.tables import render_terminal
+
+    terminal = "\n".join(render_terminal(t) for t in tables)
+    return CompareResult(
+        runs=grid_runs, tables=tables, terminal=terminal, files=files, seconds=time.time() - t0
+    )

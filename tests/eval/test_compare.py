@@ -1,0 +1,236 @@
+"""``run_compare`` through its real interface: two tiny transforms trained for a step on the tiny world."""
+
+import csv
+import io
+import json
+
+import pytest
+
+from bevkit.compare import (
+    ABLATIONS,
+    CompareError,
+    ablation_grid,
+    build_grid,
+    parse_sizes,
+    run_compare,
+)
+from bevkit.config import build_config
+from bevkit.data.protocol import DataError
+from bevkit.eval.evaluate import evaluate_checkpoint
+from bevkit.eval.tables import ProtocolMismatchError
+from bevkit.transforms.registry import UnknownTransformError
+
+TINY = [
+    "data.version=v1.0-bevkit-synth",
+    "data.batch_size=2",
+    "data.num_workers=0",
+    "data.augment=false",
+    "model.bev_width=16",
+    "model.feature_channels=16",
+    "data.grid.x_bounds=[-25,25]",
+    "data.grid.y_bounds=[-25,25]",
+    "train.tensorboard=false",
+    "data.max_val_samples=2",
+]
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_world, tmp_path_factory):
+    base = tmp_path_factory.mktemp("compare")
+    kwargs = dict(
+        tasks="vehicle,ped,lane",
+        transforms="lss,simplebev",
+        sizes="96x160",
+        epochs=1,
+        max_steps_per_epoch=1,
+        overrides=[f"data.root={tiny_world}", *TINY],
+        results_dir=base / "results",
+        runs_dir=base / "runs",
+        warmup=0,
+        runs=1,
+        measure_memory=False,
+        preview_samples=1,
+    )
+    messages = []
+    first = run_compare(**kwargs, progress=True, log=messages.append)
+    return kwargs, first, messages
+
+
+def read_results(results_dir):
+    return {
+        json.loads(p.read_text())["transform"]: json.loads(p.read_text()) for p in results_dir.glob("*.json")
+    }
+
+
+def test_compare_trains_evaluates_and_renders_every_format(setup):
+    kwargs, res, messages = setup
+    assert [(r.spec.transform, r.action) for r in res.runs] == [("lss", "trained"), ("simplebev", "trained")]
+    assert any("training in" in m for m in messages) and any("evaluating" in m for m in messages)
+    out = kwargs["results_dir"] / "compare"
+    for name in (
+        "tables.txt",
+        "tables.md",
+        "tables.csv",
+        "tables.tex",
+        "compare.json",
+        "predictions.png",
+        "iou_bars.png",
+        "iou_vs_latency.png",
+    ):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+        assert res.files[name] == out / name
+    assert (out / "tables.txt").read_text() == res.terminal + "\n" or (
+        out / "tables.txt"
+    ).read_text() == res.terminal
+    assert [t.name for t in res.tables] == ["vehicle", "pedestrian", "lane"]
+
+    # Every measured cell equals the result file it came from, read back independently with json.
+    results = read_results(kwargs["results_dir"])
+    rows = list(csv.DictReader(io.StringIO((out / "tables.csv").read_text())))
+    iou_rows = [
+        r for r in rows if r["kind"] == "iou" and r["block"] == "measured" and r["input_size"] == "96x160"
+    ]
+    assert {r["row"] for r in iou_rows} == {"lss", "simplebev"} and len(iou_rows) == 2 * (2 + 1 + 1)
+    for r in iou_rows:
+        v = results[r["row"]]["iou"][r["task"]][f"min_vis={r['min_visibility']}"]["iou@0.5"]
+        assert (r["value"] == "") if v is None else float(r["value"]) == pytest.approx(100 * v, abs=1e-4)
+    params = {r["row"]: float(r["value"]) for r in rows if r["kind"] == "params" and r["table"] == "vehicle"}
+    assert params == {k: pytest.approx(v["params"] / 1e6) for k, v in results.items()}
+    # The best mark sits on the extreme of every column with two values.
+    for col in {(r["table"], r["column_group"], r["column"]) for r in rows if r["block"] == "measured"}:
+        cells = [
+            r for r in rows if (r["table"], r["column_group"], r["column"]) == col and r["display"] != "-"
+        ]
+        if len(cells) < 2:
+            assert not any(c["best"] == "1" for c in cells)
+            continue
+        values = [float(c["display"]) for c in cells]
+        extreme = min(values) if cells[0]["kind"] != "iou" else max(values)
+        assert {c["row"] for c in cells if c["best"] == "1"} == {
+            c["row"] for c, v in zip(cells, values, strict=True) if v == extreme
+        }
+    # The vehicle table keeps the paper's 224x480 and 448x800 columns and says why they are empty.
+    text = (out / "tables.txt").read_text()
+    assert "empty cell (-): no result at 224x480 (lss, simplebev)" in text
+    assert "bevkit compare --sizes 96x160,224x480,448x800" in text
+    md, tex = (out / "tables.md").read_text(), (out / "tables.tex").read_text()
+    assert md.count("### ") == 3 and tex.count("\\begin{tabular}") == 3 and "**" in md and "\\textbf{" in tex
+    manifest = json.loads((out / "compare.json").read_text())
+    assert [r["action"] for r in manifest["runs"]] == ["trained", "trained"] and manifest["wall_seconds"] > 0
+
+
+def test_a_second_compare_reuses_the_results(setup):
+    kwargs, first, _ = setup
+    again = run_compare(**kwargs, progress=False, log=lambda m: None)
+    assert [r.action for r in again.runs] == ["reused", "reused"]
+    assert [r.result_path for r in again.runs] == [r.result_path for r in first.runs]
+    assert again.terminal == first.terminal
+
+
+def test_compare_refuses_mismatched_protocols_unless_asked_to_footnote(setup, tmp_path):
+    kwargs, first, _ = setup
+    lss = next(r for r in first.runs if r.spec.transform == "lss")
+    # The same checkpoint evaluated under another vehicle class set: a real result of another protocol.
+    other = evaluate_checkpoint(
+        lss.result["checkpoint"]["path"],
+        ["data.protocol.vehicle_classes=cvt"],
+        results_dir=tmp_path,
+        warmup=0,
+        runs=1,
+        measure_memory=False,
+        preview_samples=0,
+        progress=False,
+    )
+    args = {**kwargs, "transforms": "lss", "out_dir": tmp_path / "out"}
+    with pytest.raises(ProtocolMismatchError) as err:
+        run_compare(**args, include=[other.path], progress=False, log=lambda m: None)
+    assert "vehicle_classes" in str(err.value) and "\n" not in str(err.value)
+    assert not (tmp_path / "out" / "tables.md").exists()
+    res = run_compare(
+        **args,
+        include=[other.path],
+        allow_mixed_protocols=True,
+        pictures=False,
+        progress=False,
+        log=lambda m: None,
+    )
+    md = (tmp_path / "out" / "tables.md").read_text()
+    assert (
+        "<sup>a</sup>" in md and "measured under a different protocol: protocol.vehicle_classes='cvt'" in md
+    )
+    assert [r.label for r in res.tables[0].rows] == ["lss", f"lss ({other.path.name})"]
+
+
+def test_reported_block_is_separate_and_labelled(setup, tmp_path):
+    kwargs, _, _ = setup
+    res = run_compare(
+        **{**kwargs, "out_dir": tmp_path}, reported=True, pictures=False, progress=False, log=lambda m: None
+    )
+    md = (tmp_path / "tables.md").read_text()
+    vehicle_md = md.split("### ")[1]
+    measured_at, label_at = vehicle_md.index("| lss |"), vehicle_md.index("*Reported (published nuScenes")
+    assert measured_at < label_at < vehicle_md.index("| Splat2BEV | - | 39.6 | 42.7 | - | 44.6 | 48.2 |")
+    for table in res.tables:
+        assert table.reported_rows and {r.block for r in table.reported_rows} == {"reported"}
+        assert not any(c.best for r in table.reported_rows for c in r.cells.values())
+        assert {r.label for r in table.rows} == {"lss", "simplebev"}
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "tables.csv").read_text())))
+    reported = [r for r in rows if r["block"] == "reported"]
+    assert reported and all(r["best"] == "0" for r in reported)
+    assert {r["row"] for r in reported if r["table"] == "lane"} == {
+        "BEVFormer",
+        "PETRv2",
+        "M2BEV",
+        "MatrixVT",
+        "PointBeV",
+        "Splat2BEV",
+    }
+
+
+def test_bad_input_is_a_clear_one_line_error(tmp_path):
+    with pytest.raises(UnknownTransformError) as err:
+        run_compare(transforms="lss,simplbev", results_dir=tmp_path, progress=False)
+    assert "simplbev" in str(err.value) and "simplebev" in str(err.value) and "lss" in str(err.value)
+    with pytest.raises(DataError, match="unknown task"):
+        build_grid("vehicle,cars", ["lss"])
+    with pytest.raises(CompareError, match="compare sets task= itself"):
+        build_grid("vehicle", ["lss"], overrides=["task=lane"])
+    with pytest.raises(CompareError, match="is not HxW"):
+        parse_sizes("224by480")
+    with pytest.raises(CompareError, match="no ablations are defined for 'lss'"):
+        run_compare(ablation="lss", results_dir=tmp_path, progress=False)
+    for exc in (UnknownTransformError, DataError, CompareError):
+        assert issubclass(exc, Exception)
+
+
+def test_grid_shares_one_budget_across_transforms():
+    specs = build_grid(
+        "vehicle,ped", ["lss", "simplebev"], "224x480,448x800", epochs=3, overrides=["data.root=/d"]
+    )
+    assert [(s.transform, s.input_size) for s in specs] == [
+        ("lss", (224, 480)),
+        ("lss", (448, 800)),
+        ("simplebev", (224, 480)),
+        ("simplebev", (448, 800)),
+    ]
+    cfgs = [build_config(list(s.overrides)) for s in specs]
+    assert {(c.train.epochs, c.data.root, c.task, c.model.backbone) for c in cfgs} == {
+        (3, "/d", "vehicle,pedestrian", "tiny")
+    }
+    per_task = build_grid("vehicle,ped", ["lss"], "224x480", per_task=True)
+    assert [s.tasks for s in per_task] == [("vehicle",), ("pedestrian",)]
+
+
+def test_ablation_grid_is_the_papers_and_every_variant_is_a_valid_config():
+    specs = ablation_grid("splat2bev", "vehicle,ped,lane", (224, 480), epochs=1)
+    assert (
+        [s.variant for s in specs]
+        == [v.variant for v in ABLATIONS["splat2bev"]]
+        == ["full", "wo_dino", "wo_3stage", "wo_joint", "height_0", "height_3", "height_5"]
+    )
+    cfgs = {s.variant: build_config(list(s.overrides)) for s in specs}
+    assert cfgs["wo_dino"].transform.distill is False and cfgs["full"].transform.distill is True
+    assert cfgs["wo_3stage"].train.stages == ["pretrain", "joint"] and cfgs["full"].train.stages is None
+    assert [cfgs[f"height_{h}"].transform.bev_camera_height for h in (0, 3, 5)] == [0.0, 3.0, 5.0]
+    assert cfgs["height_3"] == cfgs["full"]  # the default height: one run serves both rows
+    assert next(s for s in specs if s.variant == "wo_joint").checkpoint == "head"

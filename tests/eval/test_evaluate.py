@@ -1,0 +1,226 @@
+"""``evaluate_checkpoint`` on a checkpoint trained for two steps on the tiny synthetic world."""
+
+import numpy as np
+import pytest
+import torch
+
+from bevkit.config import build_config, config_to_dict
+from bevkit.data import NuScenesBEVDataset
+from bevkit.data.batch import collate_samples
+from bevkit.eval.evaluate import (
+    EvalError,
+    build_model_from_config,
+    evaluate_checkpoint,
+    measure_latency,
+    read_checkpoint,
+)
+from bevkit.eval.plots import load_preview
+from bevkit.eval.results import load_result, result_path
+from bevkit.train.trainer import Trainer
+
+TINY = [
+    "data.version=v1.0-bevkit-synth",
+    "data.batch_size=2",
+    "data.num_workers=0",
+    "data.augment=false",
+    "data.protocol.input_size=[96,160]",
+    "model.bev_width=16",
+    "model.feature_channels=16",
+    "data.grid.x_bounds=[-25,25]",
+    "data.grid.y_bounds=[-25,25]",
+    "train.tensorboard=false",
+    "train.progress=false",
+    "train.epochs=1",
+    "train.max_steps_per_epoch=2",
+    "task=vehicle,pedestrian,lane",
+]
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval_run")
+    cfg = build_config(["transform=lss", f"data.root={tiny_world}", f"train.out_dir={out}", *TINY])
+    Trainer(cfg, log=lambda m: None).fit()
+    return cfg, out / "checkpoints" / "last.pt"
+
+
+@pytest.fixture(scope="module")
+def evaluation(trained, tmp_path_factory):
+    _, ckpt = trained
+    results = tmp_path_factory.mktemp("results")
+    return evaluate_checkpoint(
+        ckpt, results_dir=results, warmup=1, runs=2, measure_memory=True, preview_samples=2, progress=False
+    )
+
+
+@pytest.fixture(scope="module")
+def reloaded(trained):
+    """The checkpoint's model rebuilt here, the validation samples read here, and the logits of each."""
+    cfg, ckpt_path = trained
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    model = build_model_from_config(ckpt["config"])
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    ds = NuScenesBEVDataset(
+        root=cfg.data.root,
+        version=cfg.data.version,
+        split="val",
+        protocol=cfg.data.protocol,
+        grid=cfg.data.grid,
+        tasks=cfg.tasks,
+    )
+    samples = [ds[i] for i in range(len(ds))]
+    with torch.no_grad():
+        logits = [model(collate_samples([s])).preds for s in samples]
+    return model, samples, logits
+
+
+def brute_force_counts(samples, logits, task, min_visibility):
+    """TP/FP/FN with a plain loop over every cell of every sample."""
+    tp = fp = fn = 0
+    for sample, preds in zip(samples, logits, strict=True):
+        prob = 1.0 / (1.0 + np.exp(-preds[task]["seg"][0, 0].numpy().astype(np.float64)))
+        seg = sample["targets"][task]["seg"][0].numpy() > 0.5
+        vis = sample["targets"][task]["visibility"].numpy()
+        for r in range(seg.shape[0]):
+            for c in range(seg.shape[1]):
+                if 1 <= vis[r, c] < min_visibility:
+                    continue  # an object seen too little: neither positive nor negative
+                pred = prob[r, c] > 0.5
+                tp += pred and seg[r, c]
+                fp += pred and not seg[r, c]
+                fn += (not pred) and seg[r, c]
+    return tp, fp, fn
+
+
+def test_result_file_holds_everything_the_issue_lists(trained, evaluation):
+    cfg, ckpt = trained
+    r = load_result(evaluation.path)
+    assert evaluation.path == result_path(evaluation.path.parent, config_to_dict(cfg), "final")
+    assert r["transform"] == "lss" and r["tasks"] == ["vehicle", "pedestrian", "lane"]
+    assert set(r["iou"]["vehicle"]) == {"min_vis=1", "min_vis=2"}
+    assert r["input_size"] == [96, 160] and r["protocol"]["settings"]["input_size"] == [96, 160]
+    assert r["protocol"]["key"] == cfg.data.protocol.key()
+    assert r["config"]["settings"]["model"]["bev_width"] == 16 and len(r["config"]["fingerprint"]) == 12
+    assert r["checkpoint"]["tag"] == "final" and r["checkpoint"]["step"] == 2
+    assert r["dataset"]["split"] == "val" and r["dataset"]["num_samples"] == 3
+    assert r["device"].startswith("cpu (") and r["machine"]["torch"] == torch.__version__
+    assert r["code_version"] and r["created"]
+    # Parameters against an independent count of the rebuilt model.
+    model = build_model_from_config(read_checkpoint(ckpt)["config"])
+    assert r["params"] == sum(p.numel() for p in model.parameters()) == sum(r["params_by_part"].values())
+    # CPU peak memory: the weights are resident before the pass, which adds its activations on top.
+    assert "error" not in r["memory"], r["memory"]
+    weights_mb = r["params"] * 4 / 2**20
+    assert r["memory"]["resident_before_mb"] >= 0.9 * weights_mb
+    assert r["peak_memory_mb"] >= r["memory"]["resident_before_mb"] > 0
+    # Latency is the median of the timed runs.
+    assert r["latency"]["runs"] == 2 and r["latency_ms"] == pytest.approx(
+        float(np.median(r["latency"]["times_ms"])), rel=1e-3
+    )
+    assert r["latency"]["batch_size"] == 1 and r["latency"]["cameras"] == 6
+
+
+def test_iou_equals_a_brute_force_count_under_both_visibility_settings(evaluation, reloaded):
+    _, samples, logits = reloaded
+    r = evaluation.result
+    assert r["dataset"]["samples_hash"] and len(samples) == r["dataset"]["num_samples"] == 3
+    for task, vis in (("vehicle", 1), ("vehicle", 2), ("lane", 1)):
+        tp, fp, fn = brute_force_counts(samples, logits, task, vis)
+        counts = r["counts"][task][f"min_vis={vis}"]["iou@0.5"]
+        assert (counts["tp"], counts["fp"], counts["fn"]) == (tp, fp, fn), (task, vis)
+        iou = r["iou"][task][f"min_vis={vis}"]["iou@0.5"]
+        assert iou == (pytest.approx(tp / (tp + fp + fn)) if tp + fp + fn else None)
+
+
+def test_preview_holds_targets_and_probabilities(evaluation):
+    p = load_preview(evaluation.path.parent / evaluation.result["preview"])
+    assert len(p["sample_tokens"]) == 2 and p["images"].shape[:2] == (2, 6) and p["images"].dtype == np.uint8
+    assert p["targets"]["vehicle"]["seg"].shape == (2, 100, 100)
+    assert 0.0 <= p["probs"]["lane"].min() and p["probs"]["lane"].max() <= 1.0
+
+
+def test_overrides_change_visibility_settings_and_input_size(trained, tmp_path):
+    _, ckpt = trained
+    ev = evaluate_checkpoint(
+        ckpt,
+        [
+            "data.protocol.min_visibility=3",
+            "data.protocol.input_size=[64,128]",
+            "task=vehicle",
+            "data.max_val_samples=1",
+        ],
+        results_dir=tmp_path,
+        warmup=0,
+        runs=1,
+        measure_memory=False,
+        preview_samples=0,
+        progress=False,
+    )
+    r = ev.result
+    assert r["tasks"] == ["vehicle"] and set(r["iou"]["vehicle"]) == {"min_vis=1", "min_vis=2", "min_vis=3"}
+    assert r["input_size"] == [64, 128] and "-64x128-" in ev.path.name and ev.preview is None
+    assert r["checkpoint"]["training_protocol"]["input_size"] == [96, 160]
+    assert r["dataset"]["num_samples"] == 1
+
+
+@pytest.mark.slow
+def test_a_partial_checkpoint_gets_its_own_tag(trained, tmp_path):
+    _, ckpt = trained
+    payload = torch.load(ckpt, weights_only=True)
+    payload["finished_stage"] = False
+    partial = tmp_path / "partial.pt"
+    torch.save(payload, partial)
+    ev = evaluate_checkpoint(
+        partial,
+        ["data.max_val_samples=1"],
+        results_dir=tmp_path,
+        warmup=0,
+        runs=1,
+        measure_memory=False,
+        preview_samples=0,
+        progress=False,
+    )
+    assert ev.result["checkpoint"]["tag"] == "train@2"
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["model.bev_width=32"], "cannot override 'model.bev_width'"),
+        (["task=drivable"], "not predicted by this checkpoint"),
+        (["data.protocol.min_visibility=7"], "min_visibility must be 1, 2, 3 or 4"),
+        (["data.nonsense=1"], "unknown config key 'data.nonsense'"),
+    ],
+)
+def test_bad_overrides_are_one_line_errors(trained, tmp_path, overrides, message):
+    _, ckpt = trained
+    with pytest.raises((EvalError, ValueError)) as err:
+        evaluate_checkpoint(ckpt, overrides, results_dir=tmp_path, progress=False)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    assert not any(tmp_path.glob("*.json"))
+
+
+def test_bad_checkpoints(tmp_path):
+    with pytest.raises(EvalError, match="does not exist; give checkpoint="):
+        evaluate_checkpoint(tmp_path / "missing.pt", results_dir=tmp_path)
+    with pytest.raises(EvalError, match="no checkpoint given"):
+        evaluate_checkpoint(None, ["data.root=x"], results_dir=tmp_path)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(EvalError, match="could not be read"):
+        evaluate_checkpoint(f"{tmp_path / 'junk.pt'}", results_dir=tmp_path)
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(EvalError, match="is not a bevkit checkpoint"):
+        evaluate_checkpoint(None, [f"checkpoint={tmp_path / 'other.pt'}"], results_dir=tmp_path)
+
+
+def test_latency_times_only_the_runs_after_warmup(reloaded):
+    model, samples, _ = reloaded
+    calls = {"n": 0}
+    hook = model.register_forward_pre_hook(lambda *a: calls.__setitem__("n", calls["n"] + 1))
+    try:
+        lat = measure_latency(model, collate_samples(samples[:1]), warmup=2, runs=3)
+    finally:
+        hook.remove()
+    assert calls["n"] == 5 and len(lat["times_ms"]) == 3 and not model.training
+    assert lat["median_ms"] == pytest.approx(sorted(lat["times_ms"])[1], abs=1e-3)
