@@ -37,10 +37,11 @@ class GridRun:
     """One grid cell after the run: its spec, its result and what was done to get it."""
 
     spec: RunSpec
-    result: dict
-    result_path: Path
-    action: str  # "reused", "evaluated" (checkpoint existed) or "trained"
+    result: dict | None
+    result_path: Path | None
+    action: str  # "reused", "evaluated" (checkpoint existed), "trained" or "failed"
     seconds: float = 0.0
+    error: str | None = None
 
 
 @dataclass
@@ -55,7 +56,7 @@ class CompareResult:
 
     @property
     def results(self) -> list[dict]:
-        return [r.result for r in self.runs]
+        return [r.result for r in self.runs if r.result is not None]
 
 
 def _write_text_atomic(path: Path, text: str) -> Path:
@@ -140,6 +141,55 @@ def _preflight(specs: list[RunSpec], runs_dir: Path) -> list:
     return configs
 
 
+def _run_one(
+    spec: RunSpec,
+    cfg,
+    run_dir: Path,
+    name: str,
+    done: dict,
+    results_dir: Path,
+    retrain: bool,
+    say,
+    eval_kwargs: dict,
+) -> GridRun:
+    from bevkit.eval.evaluate import evaluate_checkpoint
+    from bevkit.train.trainer import Trainer
+
+    tag = "final" if spec.checkpoint == "final" else spec.checkpoint
+    path = result_path(results_dir, config_to_dict(cfg), tag)
+    if (
+        path in done and done[path].result is not None
+    ):  # the same run and checkpoint twice (height 3 m = full)
+        return GridRun(spec, done[path].result, path, "reused")
+    if path.is_file() and not retrain:
+        try:
+            result = load_result(path)
+        except ResultError as e:
+            raise CompareError(f"{e}; delete it or pass --retrain") from None
+        say(f"bevkit compare: {name}: reusing {path}")
+        return GridRun(spec, result, path, "reused")
+    ckpt = _checkpoint_file(run_dir, spec.checkpoint)
+    action = "evaluated"
+    if retrain or spec.checkpoint == "final" or not _finished(ckpt, spec.checkpoint):
+        # A finished run resumes to a no-op, a partial one resumes where it stopped.
+        overrides = [*spec.overrides, f"train.out_dir={run_dir}", "train.progress=false"]
+        cfg = build_config(overrides + (["train.resume=never"] if retrain else []))
+        before = _step(run_dir)
+        say(f"bevkit compare: {name}: training in {run_dir}")
+        trained = Trainer(cfg, log=say).fit()
+        action = "trained" if retrain or trained.steps != before else "evaluated"
+    if not _finished(ckpt, spec.checkpoint):
+        raise CompareError(
+            f"run {run_dir} ended without a finished {spec.checkpoint!r} checkpoint at {ckpt}; "
+            f"does {spec.transform} have that stage?"
+        )
+    say(f"bevkit compare: {name}: evaluating {ckpt}")
+    ev = evaluate_checkpoint(ckpt, results_dir=results_dir, progress=False, log=say, **eval_kwargs)
+    if ev.path != path:  # the checkpoint is not what the spec expected (e.g. another stage list)
+        say(f"bevkit compare: {name}: result written to {ev.path} (expected {path})")
+    return GridRun(spec, ev.result, ev.path, action)
+
+
 def run_grid(
     specs: list[RunSpec],
     *,
@@ -151,12 +201,14 @@ def run_grid(
     measure_memory: bool = True,
     preview_samples: int = 3,
     progress: bool = True,
+    keep_going: bool = False,
     log=None,
 ) -> list[GridRun]:
-    """Reuse, evaluate or train every spec, with one progress bar over the grid."""
-    from bevkit.eval.evaluate import evaluate_checkpoint
-    from bevkit.train.trainer import Trainer
+    """Reuse, evaluate or train every spec, with one progress bar over the grid.
 
+    With ``keep_going`` a spec whose training or evaluation raises is recorded as ``"failed"``
+    (its table cells say why) and the grid goes on; otherwise the error propagates.
+    """
     results_dir, runs_dir = Path(results_dir), Path(runs_dir)
     bar = None
     if progress:
@@ -182,46 +234,35 @@ def run_grid(
             name = f"{spec.label} {h}x{w}" + (f" [{','.join(spec.tasks)}]" if len(spec.tasks) == 1 else "")
             if bar is not None:
                 bar.set_postfix_str(name)
-            tag = "final" if spec.checkpoint == "final" else spec.checkpoint
-            path = result_path(results_dir, config_to_dict(cfg), tag)
-            if path in done:  # the same run and checkpoint twice (e.g. height 3 m = full)
-                out.append(GridRun(spec, done[path].result, path, "reused"))
-            elif path.is_file() and not retrain:
-                try:
-                    out.append(GridRun(spec, load_result(path), path, "reused"))
-                    say(f"bevkit compare: {name}: reusing {path}")
-                except ResultError as e:
-                    raise CompareError(f"{e}; delete it or pass --retrain") from None
-            else:
-                ckpt = _checkpoint_file(run_dir, spec.checkpoint)
-                action = "evaluated"
-                if retrain or spec.checkpoint == "final" or not _finished(ckpt, spec.checkpoint):
-                    # A finished run resumes to a no-op, a partial one resumes where it stopped.
-                    overrides = [*spec.overrides, f"train.out_dir={run_dir}", "train.progress=false"]
-                    cfg = build_config(overrides + (["train.resume=never"] if retrain else []))
-                    before = _step(run_dir)
-                    say(f"bevkit compare: {name}: training in {run_dir}")
-                    trained = Trainer(cfg, log=say).fit()
-                    action = "trained" if retrain or trained.steps != before else "evaluated"
-                if not _finished(ckpt, spec.checkpoint):
-                    raise CompareError(
-                        f"run {run_dir} ended without a finished {spec.checkpoint!r} checkpoint "
-                        f"at {ckpt}; does {spec.transform} have that stage?"
+            try:
+                out.append(
+                    _run_one(
+                        spec,
+                        cfg,
+                        run_dir,
+                        name,
+                        done,
+                        results_dir,
+                        retrain,
+                        say,
+                        dict(
+                            warmup=warmup,
+                            runs=runs,
+                            measure_memory=measure_memory,
+                            preview_samples=preview_samples,
+                        ),
                     )
-                say(f"bevkit compare: {name}: evaluating {ckpt}")
-                ev = evaluate_checkpoint(
-                    ckpt,
-                    results_dir=results_dir,
-                    warmup=warmup,
-                    runs=runs,
-                    measure_memory=measure_memory,
-                    preview_samples=preview_samples,
-                    progress=False,
-                    log=say,
                 )
-                if ev.path != path:  # the checkpoint is not what the spec expected (e.g. another stage list)
-                    say(f"bevkit compare: {name}: result written to {ev.path} (expected {path})")
-                out.append(GridRun(spec, ev.result, ev.path, action, time.time() - t0))
+            except Exception as e:  # noqa: BLE001 - with keep_going one broken transform spares the rest
+                if not keep_going:
+                    raise
+                error = f"{type(e).__name__}: {e}".splitlines()[0][:300]
+                say(f"bevkit compare: {name}: FAILED ({error}); continuing (keep_going)")
+                out.append(GridRun(spec, None, None, "failed", time.time() - t0, error=error))
+                if bar is not None:
+                    bar.update(1)
+                continue
+            out[-1].seconds = time.time() - t0
             done.setdefault(out[-1].result_path, out[-1])
             if bar is not None:
                 bar.update(1)
@@ -236,7 +277,12 @@ def _preview_rows(runs: list[GridRun], size) -> list[tuple[str, dict]]:
 
     rows, seen = [], set()
     for r in runs:
-        if tuple(r.spec.input_size) != tuple(size) or not r.result.get("preview") or r.spec.label in seen:
+        if (
+            r.result is None
+            or tuple(r.spec.input_size) != tuple(size)
+            or not r.result.get("preview")
+            or r.spec.label in seen
+        ):
             continue
         p = r.result_path.parent / r.result["preview"]
         if p.is_file():
@@ -269,7 +315,7 @@ def render_outputs(
 
         rows, seen = [], set()
         for r in runs:
-            if tuple(r.spec.input_size) == tuple(size) and r.spec.label not in seen:
+            if r.result is not None and tuple(r.spec.input_size) == tuple(size) and r.spec.label not in seen:
                 rows.append((r.spec.label, r.result))
                 seen.add(r.spec.label)
         if rows and len({len(r.spec.tasks) for r in runs}) == 1 and len(runs[0].spec.tasks) == len(tasks):
@@ -315,6 +361,7 @@ def run_compare(
     preview_samples: int = 3,
     pictures: bool = True,
     progress: bool = True,
+    keep_going: bool = False,
     log=None,
 ) -> CompareResult:
     """Train-or-reuse every transform on one budget, evaluate, and render the paper's tables.
@@ -338,6 +385,7 @@ def run_compare(
         warmup, runs, measure_memory, preview_samples: evaluation settings.
         pictures: write the pictures next to the tables.
         progress: a progress bar over the grid (the trainer's own bars are off).
+        keep_going: a run that fails is shown as "-" with its error instead of stopping the grid.
     """
     from bevkit.eval.tables import AblationRow, RowSource, build_ablation_tables, build_paper_tables
 
@@ -381,14 +429,19 @@ def run_compare(
             measure_memory=measure_memory,
             preview_samples=preview_samples,
             progress=progress,
+            keep_going=keep_going,
             log=log,
         )
         if specs
         else []
     )
+    failed = {r.spec.label: f"run failed: {r.error}" for r in grid_runs if r.result is None}
 
     if ablation:
-        rows = [AblationRow(r.spec.variant, [r.result]) for r in grid_runs]
+        rows = [
+            AblationRow(r.spec.variant, [r.result] if r.result else [], note=failed.get(r.spec.label))
+            for r in grid_runs
+        ]
         tables = build_ablation_tables(
             rows,
             tasks=task_list,
@@ -399,7 +452,9 @@ def run_compare(
     else:
         sources: dict[str, list[dict]] = {}
         for r in grid_runs:
-            sources.setdefault(r.spec.label, []).append(r.result)
+            rs = sources.setdefault(r.spec.label, [])
+            if r.result is not None:
+                rs.append(r.result)
         for r in extra:
             label = (
                 r["transform"]
@@ -407,7 +462,7 @@ def run_compare(
                 else f"{r['transform']} ({Path(r['path']).name})"
             )
             sources.setdefault(label, []).append(r)
-        row_sources = [RowSource(label, rs) for label, rs in sources.items()]
+        row_sources = [RowSource(label, rs, note=failed.get(label)) for label, rs in sources.items()]
         tables = []
         for task in task_list:
             # The paper's layout: vehicle at 224x480 and 448x800, the other tasks at 224x480.
@@ -456,7 +511,8 @@ def run_compare(
                 "tasks": list(r.spec.tasks),
                 "action": r.action,
                 "seconds": round(r.seconds, 1),
-                "result": str(r.result_path),
+                "result": str(r.result_path) if r.result_path else None,
+                "error": r.error,
             }
             for r in grid_runs
         ],

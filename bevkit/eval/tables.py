@@ -160,10 +160,14 @@ class Table:
 
 @dataclass
 class RowSource:
-    """A measured row: its label and the results that fill it (one per input size, per task set)."""
+    """A measured row: its label and the results that fill it (one per input size, per task set).
+
+    ``note`` says why a row has no results (e.g. its run failed); its empty cells cite it.
+    """
 
     label: str
     results: list[dict]
+    note: str | None = None
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -350,6 +354,8 @@ def _fill_rows(
     for col in columns:
         for i, src in enumerate(sources):
             result, reason = _pick(src.results, src.label, col.task, col.size)
+            if result is None and src.note and not src.results:
+                reason = src.note
             if result is None:
                 rows[i].cells[col.key] = Cell(missing=reason)
                 notes.empty(reason, f"{src.label}")
@@ -587,6 +593,7 @@ class AblationRow:
     variant: str
     results: list[dict]
     label: str | None = None
+    note: str | None = None  # why there are no results (e.g. the run failed)
 
 
 #: The Splat2BEV paper's ablations: variant -> (which table, label, reported-number lookup).
@@ -680,7 +687,7 @@ def build_ablation_tables(
             continue
         iou_cols = _ablation_columns(tasks, size)
         columns = iou_cols + _cost_columns(tasks[0], size)
-        sources = [RowSource(r.label or ABLATION_VARIANTS[r.variant][1], r.results) for r in members]
+        sources = [RowSource(r.label or ABLATION_VARIANTS[r.variant][1], r.results, r.note) for r in members]
         notes = _Notes()
         filled = _fill_rows(columns, sources, notes, allow_mixed_protocols, f"ablation {group}")
         all_results = [x for s in sources for x in s.results]

@@ -234,3 +234,28 @@ def test_ablation_grid_is_the_papers_and_every_variant_is_a_valid_config():
     assert [cfgs[f"height_{h}"].transform.bev_camera_height for h in (0, 3, 5)] == [0.0, 3.0, 5.0]
     assert cfgs["height_3"] == cfgs["full"]  # the default height: one run serves both rows
     assert next(s for s in specs if s.variant == "wo_joint").checkpoint == "head"
+
+
+def test_keep_going_shows_a_failed_run_as_empty_cells_with_its_error(tiny_world, tmp_path):
+    # Zero training samples: the trainer refuses them; the run fails before any step.
+    kwargs = dict(
+        tasks="vehicle",
+        transforms="lss",
+        sizes="96x160",
+        epochs=1,
+        max_steps_per_epoch=1,
+        overrides=[f"data.root={tiny_world}", *TINY, "data.max_train_samples=0"],
+        results_dir=tmp_path / "results",
+        runs_dir=tmp_path / "runs",
+        measure_memory=False,
+        progress=False,
+        log=lambda m: None,
+    )
+    with pytest.raises(DataError, match="max_samples"):
+        run_compare(**kwargs)
+    res = run_compare(**kwargs, keep_going=True)
+    assert [r.action for r in res.runs] == ["failed"] and "max_samples" in res.runs[0].error
+    cell = res.tables[0].rows[0].cells["vehicle/96x160/min_vis=1"]
+    assert cell.value is None and cell.missing.startswith("run failed: DataError")
+    assert "empty cell (-): run failed: DataError" in res.terminal
+    assert json.loads((tmp_path / "results" / "compare" / "compare.json").read_text())["runs"][0]["error"]
