@@ -224,3 +224,23 @@ def test_latency_times_only_the_runs_after_warmup(reloaded):
         hook.remove()
     assert calls["n"] == 5 and len(lat["times_ms"]) == 3 and not model.training
     assert lat["median_ms"] == pytest.approx(sorted(lat["times_ms"])[1], abs=1e-3)
+
+
+@pytest.mark.parametrize("name", ["lss", "simplebev", "splat2bev"])
+def test_a_saved_config_rebuilds_exactly(name):
+    from bevkit.eval.evaluate import config_from_checkpoint
+
+    saved = config_to_dict(
+        build_config(
+            [
+                f"transform={name}",
+                "train.lr=2e-06",
+                "data.root=/data/a b,c",
+                "train.stages=null",
+                "data.protocol.input_size=[448,800]",
+            ]
+        )
+    )
+    assert config_to_dict(config_from_checkpoint(saved)) == saved
+    again = config_to_dict(config_from_checkpoint(saved, ["data.protocol.min_visibility=1"]))
+    assert again["data"]["protocol"]["min_visibility"] == 1 and again["model"] == saved["model"]
