@@ -114,7 +114,7 @@ class _ChunkPairs:
     stop: int
     order: torch.Tensor  # [Mc] int64
     crow: torch.Tensor  # [n_pix + 1] int32
-    pixel: torch.Tensor  # [P] int32, lane-major pixel of each pair
+    counts: torch.Tensor  # [n_pix] int64, pairs per lane-major pixel
     gauss: torch.Tensor  # [P] int32, local Gaussian index
     alpha: torch.Tensor  # [P]
     trans: torch.Tensor  # [P], transmittance in front of the pair
@@ -198,7 +198,8 @@ def _empty_pairs(start, stop, order, layout, dtype, device, need_backward) -> _C
     none_f = torch.zeros(0, dtype=dtype, device=device)
     pairs = _ChunkPairs(start=start, stop=stop, order=order,
                         crow=torch.zeros(layout.n_pix + 1, dtype=torch.int32, device=device),
-                        pixel=none_i, gauss=none_i, alpha=none_f, trans=none_f, weight=none_f)
+                        counts=torch.zeros(layout.n_pix, dtype=torch.int64, device=device), gauss=none_i,
+                        alpha=none_f, trans=none_f, weight=none_f)
     if need_backward:
         pairs.gauss_crow = torch.zeros(stop - start + 1, dtype=torch.int32, device=device)
         pairs.gauss_col = none_i
@@ -228,77 +229,94 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
     row1 = torch.floor(ell.my + ey - 0.5).clamp(-1, H - 1)
     seg_g, seg_local = _ragged_arange((row1 - row0 + 1).clamp_min(0).long())
     seg_row = _take(row0.long(), seg_g) + seg_local
-    a_s, b_s = _take(ell.a, seg_g), _take(ell.b, seg_g)
+    a_s = _take(ell.a, seg_g)
     dy = seg_row.double() + 0.5 - _take(ell.my, seg_g)
     half = torch.sqrt((2 * a_s * _take(ell.level, seg_g) - _take(ell.det, seg_g) * dy * dy).clamp_min(0)) / a_s
-    centre = _take(ell.mx, seg_g) - b_s * dy / a_s
+    b_dy = _take(ell.b, seg_g) * dy
+    mx_s = _take(ell.mx, seg_g)
+    centre = mx_s - b_dy / a_s
     col0 = torch.ceil(centre - half - 0.5).clamp(0, W).long()
     col1 = torch.floor(centre + half - 0.5).clamp(-1, W - 1).long()
     blk0 = torch.div(col0, BLOCK, rounding_mode="floor")
     n_blk_seg = (torch.div(col1, BLOCK, rounding_mode="floor") - blk0 + 1) * (col1 >= col0)
+    # sigma at offset dx = mx - px is A dx^2 + B dx + C along the row (dy = my - py = -dy).
+    seg_A = 0.5 * a_s
+    seg_B = -b_dy
+    seg_C = 0.5 * _take(ell.c, seg_g) * dy * dy - _take(ell.log_o, seg_g)
 
     # Block pairs, generated Gaussian-major; sorting by (block key, depth rank) lists every
     # block's Gaussians front to back.
-    q_seg, q_local = _ragged_arange(n_blk_seg)
-    if q_seg.numel() == 0:
+    q_seg_gen, q_local = _ragged_arange(n_blk_seg)
+    if q_seg_gen.numel() == 0:
         return _empty_pairs(start, stop, depth_rank, layout, dtype, device, need_backward), (
             None if carry_log_t is None else torch.zeros_like(carry_log_t))
-    q_g_gen = _take(seg_g, q_seg)
-    q_blk = _take(blk0, q_seg) + q_local
-    key_gen = _take(seg_row, q_seg) * n_blk + q_blk
-    lo_gen = (_take(col0, q_seg) - q_blk * BLOCK).clamp_min(0)
-    hi_gen = (_take(col1, q_seg) - q_blk * BLOCK).clamp_max(BLOCK - 1)
+    q_g_gen = _take(seg_g, q_seg_gen)
+    q_blk = _take(blk0, q_seg_gen) + q_local
+    key_gen = _take(seg_row, q_seg_gen) * n_blk + q_blk
+    lo_gen = (_take(col0, q_seg_gen) - q_blk * BLOCK).clamp_min(0)
+    hi_gen = (_take(col1, q_seg_gen) - q_blk * BLOCK).clamp_max(BLOCK - 1)
     sort_key = key_gen * Mc + _take(depth_rank, q_g_gen)
     if n_keys * Mc < 2 ** 31:
         sort_key = sort_key.to(torch.int32)
     sort_key, perm = torch.sort(sort_key)  # keys are unique, so no stability is needed
     key = torch.div(sort_key.long(), Mc, rounding_mode="floor")
-    q_g = _take(q_g_gen, perm)
+    q_seg = _take(q_seg_gen, perm)
     lo, hi = _take(lo_gen, perm), _take(hi_gen, perm)
+    Q = key.numel()
 
-    # Exponent E = log o - sigma of every lane, a quadratic in the lane's offset from the
-    # block centre (one small matmul); alpha = exp(min(E, log 0.999)).
-    q_row = torch.div(key, n_blk, rounding_mode="floor")
-    q_col = (key - q_row * n_blk) * BLOCK
-    gy = _take(ell.my, q_g) - (q_row.double() + 0.5)
-    gx = _take(ell.mx, q_g) - (q_col.double() + 0.5 + 0.5 * (BLOCK - 1))
-    qa, qb, qc = _take(ell.a, q_g), _take(ell.b, q_g), _take(ell.c, q_g)
-    k0 = _take(ell.log_o, q_g) - (0.5 * qa * gx * gx + qb * gx * gy + 0.5 * qc * gy * gy)
-    k12 = torch.stack([qa * gx + qb * gy, -0.5 * qa], dim=1)
-    offset = torch.arange(BLOCK, device=device, dtype=torch.float64) - 0.5 * (BLOCK - 1)
-    exponent = torch.addmm(k0.to(dtype)[:, None], k12.to(dtype), torch.stack([offset, offset * offset]).to(dtype))
+    # Pairs per lane-major pixel from histograms of the span ends: a block's Gaussians cover
+    # lane l when lo <= l <= hi.
+    lo_hist = torch.bincount(key * BLOCK + lo, minlength=n_keys * BLOCK).view(n_keys, BLOCK)
+    hi_hist = torch.bincount(key * BLOCK + hi, minlength=n_keys * BLOCK).view(n_keys, BLOCK)
+    counts = torch.cumsum(lo_hist, 1) - torch.cumsum(hi_hist, 1) + hi_hist
+    counts = counts.t().reshape(-1)
+    crow = torch.zeros(layout.n_pix + 1, dtype=torch.int64, device=device)
+    torch.cumsum(counts, 0, out=crow[1:])
 
-    # Lane-major nonzero over the span mask: pairs come out grouped by pixel, front to back.
+    # Lane-major [BLOCK, Q] tables; a nonzero over the span mask then emits every pair grouped
+    # by pixel and front to back, and each per-pair value is one gather from a table.
     lanes = torch.arange(BLOCK, device=device)[:, None]
-    lane, q = torch.nonzero((lanes >= lo[None, :]) & (lanes <= hi[None, :]), as_tuple=True)
-    pixel = lane * n_keys + _take(key, q)
-    crow = torch.searchsorted(pixel, torch.arange(layout.n_pix + 1, device=device))
+    flat = torch.nonzero(((lanes >= lo[None, :]) & (lanes <= hi[None, :])).view(-1)).squeeze(1)
+    # Exponent E = log o - sigma per lane, a quadratic in the lane's offset t from the block
+    # centre (one small matmul); alpha = exp(min(E, log 0.999)).
+    gx = _take(mx_s, q_seg) - ((key % n_blk) * BLOCK).double() - 0.5 * BLOCK
+    qA, qB = _take(seg_A, q_seg), _take(seg_B, q_seg)
+    k0 = -((qA * gx + qB) * gx + _take(seg_C, q_seg))
+    k12 = torch.stack([2 * qA * gx + qB, -qA])
+    offset = torch.arange(BLOCK, device=device, dtype=torch.float64) - 0.5 * (BLOCK - 1)
+    powers = torch.stack([offset, offset * offset], dim=1)
+    exponent = torch.addmm(k0.to(dtype)[None, :], powers.to(dtype), k12.to(dtype))  # [BLOCK, Q]
 
-    alpha = _take(exponent.view(-1), q * BLOCK + lane).clamp_max_(LOG_ALPHA_MAX).exp_()
+    alpha = _take(exponent.view(-1), flat).clamp_max_(LOG_ALPHA_MAX).exp_()
     alpha.masked_fill_(alpha < ALPHA_MIN, 0.0)
     log_t = alpha.neg().log1p_()
-    cum = torch.zeros(lane.numel() + 1, dtype=torch.float64, device=device)
+    P = flat.numel()
+    cum = torch.zeros(P + 1, dtype=torch.float64, device=device)
     torch.cumsum(log_t, 0, dtype=torch.float64, out=cum[1:])
     row_base = _take(cum, crow[:-1])
     if carry_log_t is not None:
         row_base = row_base - carry_log_t
-    incl = cum[1:] - _take(row_base, pixel)
+    pair_base = torch.repeat_interleave(row_base, counts, output_size=P)
+    incl = cum[1:] - pair_base
     alpha.masked_fill_(incl <= LOG_T_MIN, 0.0)
-    trans = (incl - log_t).to(dtype).exp_()
+    trans = (cum[:-1] - pair_base).to(dtype).exp_()
+    gauss_table = _take(seg_g, q_seg).to(torch.int32).expand(BLOCK, Q).reshape(-1)
     pairs = _ChunkPairs(start=start, stop=stop, order=depth_rank, crow=crow.to(torch.int32),
-                        pixel=pixel.to(torch.int32), gauss=_take(q_g, q).to(torch.int32),
-                        alpha=alpha, trans=trans, weight=alpha * trans)
+                        counts=counts, gauss=_take(gauss_table, flat), alpha=alpha, trans=trans,
+                        weight=alpha * trans)
 
     if need_backward:
         # A pair's Gaussian-major slot: its block pair's start in generation order plus its
-        # lane's offset inside the span.
+        # lane's offset inside the span; the Gaussian-major columns are the pixels.
         count_gen = hi_gen - lo_gen + 1
         start_gen = torch.cumsum(count_gen, 0) - count_gen
-        slot = _take(_take(start_gen, perm) - lo, q) + lane
+        slot_table = (_take(start_gen, perm) - lo)[None, :] + lanes
+        pixel_table = (lanes * n_keys + key[None, :]).to(torch.int32)
+        slot = _take(slot_table.view(-1), flat)
         gcrow = torch.zeros(Mc + 1, dtype=torch.int64, device=device)
         gcrow.index_add_(0, q_g_gen + 1, count_gen)
-        gcol = torch.empty(lane.numel(), dtype=torch.int32, device=device)
-        gcol.index_copy_(0, slot, pairs.pixel)
+        gcol = torch.empty(P, dtype=torch.int32, device=device)
+        gcol.index_copy_(0, slot, _take(pixel_table.view(-1), flat))
         pairs.gauss_crow = torch.cumsum(gcrow, 0).to(torch.int32)
         pairs.gauss_col = gcol
         pairs.gauss_slot = slot
@@ -371,7 +389,7 @@ class _BlendGaussians(torch.autograd.Function):
             crow = pairs.crow.long()
             row_end = _take(cum, crow[1:])
             # behind_k: sum of w (G . f) over the pairs after k in its pixel, all chunks.
-            behind = _take(row_end + later, pairs.pixel) - cum[1:]
+            behind = torch.repeat_interleave(row_end + later, pairs.counts, output_size=P) - cum[1:]
             later += row_end - _take(cum, crow[:-1])
             alpha = pairs.alpha
             g_alpha = pairs.trans * s - behind.to(dtype) / (1.0 - alpha)
