@@ -58,6 +58,7 @@ __all__ = [
     "code_version",
     "machine_info",
     "utc_now",
+    "summarize_result",
 ]
 
 RESULT_SCHEMA = "bevkit.result/1"
@@ -332,3 +333,26 @@ def machine_info(device=None) -> dict:
 
 def utc_now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def summarize_result(result: dict, path: str | Path | None = None) -> str:
+    """A few lines for the CLI to print after ``bevkit eval``: where, what, IoU per task and setting, cost."""
+    h, w = result["input_size"]
+    d = result.get("dataset", {})
+    tag = result.get("checkpoint", {}).get("tag", "?")
+    where = f"{d.get('version', '?')} {d.get('split', '?')} ({d.get('num_samples', '?')} samples)"
+    lines = [f"bevkit eval: {result['transform']} at {h}x{w} on {where}, checkpoint {tag}"]
+    for task, by_vis in result["iou"].items():
+        parts = []
+        for vis, entry in sorted(by_vis.items()):
+            v = entry.get("iou@0.5")
+            parts.append(f"{vis} {'n/a' if v is None else f'{100 * v:.1f}'}")
+        lines.append(f"  {task:<12} IoU@0.5 (%): {', '.join(parts)}")
+    lat, mem = result.get("latency_ms"), result.get("peak_memory_mb")
+    lat_text = "n/a" if lat is None else f"{lat:.1f} ms"
+    mem_text = "n/a" if mem is None else f"{mem:.0f} MB"
+    lines.append(f"  params {result['params'] / 1e6:.2f} M, latency {lat_text}, peak memory {mem_text} "
+                 f"on {result.get('device', '?')}")
+    if path is not None:
+        lines.append(f"  result: {path}")
+    return "\n".join(lines)

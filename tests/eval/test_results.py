@@ -162,3 +162,13 @@ def test_provenance():
     assert code_version().startswith(bevkit.__version__)
     m = machine_info("cpu")
     assert m["cpu_count"] == os.cpu_count() and m["torch"] and m["gpu"] is None and m["threads"] >= 1
+
+
+def test_summary_lines_for_the_cli():
+    from bevkit.eval.results import summarize_result
+
+    r = minimal_result(params=2_500_000, peak_memory_mb=None)
+    r["iou"]["vehicle"]["min_vis=2"]["iou@0.5"] = None
+    text = summarize_result(r, "results/x.json")
+    assert "min_vis=1 25.0, min_vis=2 n/a" in text and "params 2.50 M" in text and "peak memory n/a" in text
+    assert text.splitlines()[-1] == "  result: results/x.json"
