@@ -105,7 +105,9 @@ class BEVModel(nn.Module):
                 f"view transform {self.view_transform.name!r} returned bev "
                 f"{tuple(out.bev.shape)}, expected {expected} ([B, out_channels, X, Y])"
             )
-        preds = self.heads(self.bev_encoder(out.bev))
+        # A transform may hand back a channels-last view; torch 2.14.1's CPU backward of a 1x1 stride-2
+        # conv (the encoder's shortcut) corrupts memory on such inputs, so the encoder gets a plain layout.
+        preds = self.heads(self.bev_encoder(out.bev.contiguous()))
         return BEVModelOutput(preds=preds, transform=out)
 
 
