@@ -27,10 +27,16 @@ from bevkit.geometry import BEVGrid
 
 from .protocol import OBJECT_TASKS, RASTER_FIELDS, RASTER_VERSION, DataError, Protocol
 
-__all__ = ["TargetCache", "default_cache_dir", "atomic_write_bytes", "atomic_savez"]
+__all__ = ["TargetCache", "default_cache_dir", "atomic_write_bytes", "atomic_savez", "as_cached_dtypes"]
 
 _OBJECT_FIELDS = ("seg", "visibility", "center", "offset")
 _DTYPES = {"seg": np.uint8, "visibility": np.uint8, "center": np.float16, "offset": np.float16}
+
+
+def as_cached_dtypes(rasters: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np.ndarray]]:
+    """Cast fresh rasters to the dtypes the cache stores, so a sample reads the same whether cached or not."""
+    return {task: {name: np.asarray(a).astype(_DTYPES.get(name, np.asarray(a).dtype), copy=False)
+                   for name, a in fields.items()} for task, fields in rasters.items()}
 
 
 def default_cache_dir(root) -> Path:

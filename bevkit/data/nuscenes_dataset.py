@@ -24,7 +24,7 @@ from PIL import UnidentifiedImageError
 from bevkit.geometry import BEVGrid, invert_rigid, make_transform
 
 from .augmentation import ImageAugmentation, base_image_transform, load_image
-from .cache import TargetCache, default_cache_dir
+from .cache import TargetCache, as_cached_dtypes, default_cache_dir
 from .depth import ReferenceDepth, project_points_to_depth
 from .protocol import CAMERAS, DEFAULT_TASKS, MAP_TASKS, OBJECT_TASKS, DataError, Protocol, check_tasks
 from .targets import (
@@ -287,7 +287,8 @@ class NuScenesBEVDataset(torch.utils.data.Dataset):
         cached = self.cache.load(sample["token"], self.tasks) if self.cache is not None else {}
         missing = [t for t in self.tasks if t not in cached]
         if missing:
-            fresh = self.compute_targets(sample, ego_to_global, missing)
+            # Quantised like the cache, so the first epoch trains on the same values as the next.
+            fresh = as_cached_dtypes(self.compute_targets(sample, ego_to_global, missing))
             if self.cache is not None:
                 self.cache.save(sample["token"], fresh)
             cached.update(fresh)

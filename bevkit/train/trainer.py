@@ -275,7 +275,7 @@ class Trainer:
             except KeyboardInterrupt:
                 path = self._save(stage, si, state["epoch"], state["batch_in_epoch"], state["step"],
                                   optimizer, scheduler, scaler, finished=False, metrics=last_metrics,
-                                  rng=state.get("rng"))
+                                  rng=state.get("rng"), buffers=state.get("buffers"))
                 self.log(f"bevkit: interrupted; checkpoint saved to {path}. Run the same command to resume.")
                 raise
             finished = epoch + 1 == stage.epochs
@@ -320,7 +320,10 @@ class Trainer:
                 break
             batch = batch.to(self.device, non_blocking=True)
             if (i - skip) % accum == 0:
-                state["rng"] = rng_state()  # an interrupt resumes this step with the same randomness
+                # An interrupt mid-step resumes this step as if it never started: same randomness,
+                # and batch-norm statistics from before its forward pass.
+                state["rng"] = rng_state()
+                state["buffers"] = {k: b.detach().clone() for k, b in self.model.named_buffers()}
             with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.use_amp):
                 out = train_model(batch)
                 loss, parts = compute_loss(out, batch, stage.objective)
@@ -386,7 +389,7 @@ class Trainer:
         return values
 
     def _save(self, stage, si, epoch, batch_in_epoch, step, optimizer, scheduler, scaler, *, finished,
-              metrics, rng=None) -> Path:
+              metrics, rng=None, buffers=None) -> Path:
         path = self.run_dir / "checkpoints" / "last.pt"
         if self.dist.is_main:
             save_checkpoint(path, {
@@ -400,7 +403,7 @@ class Trainer:
                 "batch_in_epoch": batch_in_epoch,
                 "step": step,
                 "finished_stage": finished,
-                "model": self.model.state_dict(),
+                "model": _with_buffers(self.model.state_dict(), buffers),
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
                 "scaler": scaler.state_dict() if scaler.is_enabled() else {},
@@ -410,6 +413,11 @@ class Trainer:
         if self.dist.enabled:
             dist.barrier()
         return path
+
+
+def _with_buffers(state: dict, buffers: dict | None) -> dict:
+    # Non-persistent buffers (normalisation constants) are not part of a state dict.
+    return {**state, **{k: v for k, v in (buffers or {}).items() if k in state}}
 
 
 def _index_targets(t, keep):
