@@ -889,10 +889,10 @@ def _place_distractors(b: _Builder, blocks, carparks, strips, walk_w, edge_l, ed
                                 0.0,
                             )
                         )
-                        # A taller row behind, for the skyline.
-                        if rng.random() < 0.5:
+                        # Sometimes a taller row behind, for the skyline (a lower one would be hidden).
+                        h2 = float(rng.uniform(10.0, 45.0))
+                        if rng.random() < 0.35 and h2 > height + 6.0:
                             d2 = float(rng.uniform(10.0, 25.0))
-                            h2 = float(rng.uniform(10.0, 45.0))
                             vc2 = vc + side * (depth / 2 + float(rng.uniform(3.0, 10.0)) + d2 / 2)
                             b.add_object(
                                 SceneObject(
