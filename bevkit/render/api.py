@@ -66,8 +66,14 @@ def select_backend(backend: str, device: torch.device, dtype: torch.dtype) -> st
 
 
 def _check_finite(name: str, t: torch.Tensor | None) -> None:
-    if t is not None and not torch.isfinite(t).all():
-        bad = int((~torch.isfinite(t)).sum())
+    if t is None or not t.is_floating_point():
+        return
+    # A sum is one fast pass and is non-finite whenever an entry is; only then count exactly
+    # (a finite tensor whose sum overflows passes the count).
+    if torch.isfinite(t.detach().sum()):
+        return
+    bad = int((~torch.isfinite(t.detach())).sum())
+    if bad:
         raise ValueError(f"{name} has {bad} NaN or inf entries; clean the Gaussians before rendering")
 
 
@@ -96,9 +102,11 @@ def _check_inputs(means, opacities, features, covariances, quats, scales, backgr
     for name, t in (("means", means), ("opacities", opacities), ("features", features),
                     ("covariances", covariances), ("quats", quats), ("scales", scales), ("background", background)):
         _check_finite(name, t)
-    if opacities.numel() and (opacities.min() < 0 or opacities.max() > 1):
-        raise ValueError(f"opacities must lie in [0, 1] (apply a sigmoid first), got range "
-                         f"[{float(opacities.min()):.4g}, {float(opacities.max()):.4g}]")
+    if opacities.numel():
+        lo, hi = torch.aminmax(opacities.detach())
+        if lo < 0 or hi > 1:
+            raise ValueError(f"opacities must lie in [0, 1] (apply a sigmoid first), got range "
+                             f"[{float(lo):.4g}, {float(hi):.4g}]")
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"width and height must be positive, got {width} x {height}")
 
@@ -108,22 +116,22 @@ def _render_one_torch(means, opacities, features, camera, width, height, covaria
     C = features.shape[-1]
     proj = project_gaussians(means, covariances, camera, width, height, opacities=opacities,
                              eps2d=eps2d, near=near, far=far)
-    idx = torch.nonzero(proj.visible).squeeze(1)
     with torch.no_grad():
-        sigma_max = proj.cov2d[idx].diagonal(dim1=-2, dim2=-1).amax(dim=-1).clamp_min(0).sqrt() if idx.numel() else None
-    if sigma_max is not None:
-        absurd = int((sigma_max > _ABSURD_FOOTPRINT * max(width, height)).sum())
-        if absurd:
-            warnings.warn(f"{absurd} Gaussians have a 2D standard deviation over {_ABSURD_FOOTPRINT:g}x the "
-                          f"{width}x{height} image; check the scales' units. Each costs up to H*W pairs.",
-                          stacklevel=3)
-    depth = proj.depths[idx]
-    order = torch.sort(depth.detach(), stable=True)[1]
-    idx, depth = idx[order], depth[order]
-    ones = torch.ones_like(depth)[:, None]
-    stacked = torch.cat([features[idx], depth[:, None], ones], dim=1)
-    out = rasterize_sorted(proj.means2d[idx], proj.conics[idx], opacities[idx], stacked, height, width,
-                           pair_budget=pair_budget)
+        sigma_max = torch.amax(proj.cov2d.diagonal(dim1=-2, dim2=-1), dim=-1).clamp_min(0).sqrt()
+        absurd = int((proj.visible & (sigma_max > _ABSURD_FOOTPRINT * max(width, height))).sum())
+    if absurd:
+        warnings.warn(f"{absurd} Gaussians have a 2D standard deviation over {_ABSURD_FOOTPRINT:g}x the "
+                      f"{width}x{height} image; check the scales' units. Each costs up to H*W pairs.",
+                      stacklevel=3)
+    # Visible Gaussians front to back; index_select is the fast gather on CPU.
+    visible = torch.nonzero(proj.visible).squeeze(1)
+    depth_all = proj.depths.detach()
+    idx = torch.index_select(visible, 0, torch.sort(torch.index_select(depth_all, 0, visible), stable=True)[1])
+    depth = torch.index_select(proj.depths, 0, idx)
+    stacked = torch.cat([torch.index_select(features, 0, idx), depth[:, None], torch.ones_like(depth)[:, None]],
+                        dim=1)
+    out = rasterize_sorted(torch.index_select(proj.means2d, 0, idx), torch.index_select(proj.conics, 0, idx),
+                           torch.index_select(opacities, 0, idx), stacked, height, width, pair_budget=pair_budget)
     alpha = out[..., C + 1]
     feats = out[..., :C]
     if background is not None:

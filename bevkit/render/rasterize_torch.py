@@ -311,7 +311,8 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
         count_gen = hi_gen - lo_gen + 1
         start_gen = torch.cumsum(count_gen, 0) - count_gen
         slot_table = (_take(start_gen, perm) - lo)[None, :] + lanes
-        pixel_table = (lanes * n_keys + key[None, :]).to(torch.int32)
+        lanes32 = lanes.to(torch.int32)
+        pixel_table = lanes32 * n_keys + key.to(torch.int32)[None, :]
         slot = _take(slot_table.view(-1), flat)
         gcrow = torch.zeros(Mc + 1, dtype=torch.int64, device=device)
         gcrow.index_add_(0, q_g_gen + 1, count_gen)
@@ -399,7 +400,7 @@ class _BlendGaussians(torch.autograd.Function):
 
             slot = pairs.gauss_slot
             gw = torch.empty(P, dtype=dtype, device=device).index_copy_(0, slot, pairs.weight)
-            gv = torch.empty(P, dtype=torch.float64, device=device).index_copy_(0, slot, v_sigma.double())
+            gv = torch.empty(P, dtype=dtype, device=device).index_copy_(0, slot, v_sigma).double()
             g_local_features = _csr(pairs.gauss_crow, pairs.gauss_col, gw, (Mc, layout.n_pix)) @ grad_out
             mom = _csr(pairs.gauss_crow, pairs.gauss_col, gv, (Mc, layout.n_pix)) @ moments  # [Mc, 6]
             m0, m_x, m_y, m_xx, m_xy, m_yy = mom.unbind(-1)
