@@ -28,6 +28,7 @@ class Splat2BEVConfig:
         gaussian_stride: 4 = one Gaussian per pixel of the 1/4-resolution grid; 1 = full resolution.
         num_depth_candidates: ``D`` plane-sweep candidates, spaced linearly in inverse depth.
         near, far: z-depth range of the candidates in metres.
+        initial_depth: the untrained generator's depth in metres (a prior on the depth head's bias).
         multiview_channels: channels of the multi-view CNN and transformer (1/4 resolution).
         attention_blocks: transformer blocks (windowed self-attention + ring-neighbour cross-attention).
         attention_heads: heads of each attention.
@@ -78,6 +79,7 @@ class Splat2BEVConfig:
     num_depth_candidates: int = 32
     near: float = 1.0
     far: float = 60.0
+    initial_depth: float = 10.0
     multiview_channels: int = 32
     attention_blocks: int = 1
     attention_heads: int = 2
@@ -166,6 +168,10 @@ class Splat2BEVConfig:
             f"num_depth_candidates must be >= 2, got {self.num_depth_candidates}",
         )
         need(0 < self.near < self.far, f"need 0 < near < far (metres), got near={self.near}, far={self.far}")
+        need(
+            self.near < self.initial_depth < self.far,
+            f"initial_depth must lie in (near, far) = ({self.near}, {self.far}), got {self.initial_depth}",
+        )
         need(
             self.cost_volume_stride in (4, 8),
             f"cost_volume_stride must be 4 or 8, got {self.cost_volume_stride}",

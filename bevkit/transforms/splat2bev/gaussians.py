@@ -31,6 +31,7 @@ __all__ = [
     "unproject_gaussian_means",
     "expected_depth",
     "REFINE_BINS",
+    "depth_prior_logits",
 ]
 
 #: The depth refinement moves the disparity by at most this many candidate spacings.
@@ -134,6 +135,28 @@ def expected_depth(logits: Tensor, residual: Tensor, candidates: Tensor) -> Tens
     return 1.0 / disp.clamp(disparity.min(), disparity.max())
 
 
+def depth_prior_logits(candidates: Tensor, depth: float) -> Tensor:
+    """``[D]`` logits ``-disparity / tau`` whose softmax has expected depth ``1 / E[disparity] = depth``.
+
+    ``tau`` is found by bisection (the expected disparity grows monotonically with ``tau``).
+    """
+    disp = 1.0 / candidates.double()
+    target = 1.0 / float(depth)
+    if not disp.min() < target < disp.max():
+        raise ValueError(
+            f"initial_depth {depth} m must lie strictly inside the candidate range "
+            f"[{1 / float(disp.max()):.3g}, {1 / float(disp.min()):.3g}] m"
+        )
+    lo, hi = 1e-6, 1e3
+    for _ in range(200):
+        tau = (lo * hi) ** 0.5
+        mean = float((torch.softmax(-disp / tau, 0) * disp).sum())
+        lo, hi = (tau, hi) if mean < target else (lo, tau)
+    return (-disp / ((lo * hi) ** 0.5)).to(
+        candidates.dtype if candidates.is_floating_point() else torch.float32
+    )
+
+
 class GaussianHeads(nn.Module):
     """Separate 1 x 1 heads from the U-Net output to depth and every Gaussian attribute.
 
@@ -142,10 +165,21 @@ class GaussianHeads(nn.Module):
         num_candidates: ``D``.
         feature_dim: ``C`` of the Gaussian features.
         scale_min, scale_max: bounds of the scale in units of ``0.1 * depth / f``.
+        candidates, initial_depth: with both, the depth head's bias starts at
+            :func:`depth_prior_logits` so that the untrained generator places Gaussians at about
+            ``initial_depth`` metres instead of the ~2 m that uniform candidate weights give.
     """
 
     def __init__(
-        self, in_channels: int, num_candidates: int, feature_dim: int, *, scale_min: float, scale_max: float
+        self,
+        in_channels: int,
+        num_candidates: int,
+        feature_dim: int,
+        *,
+        scale_min: float,
+        scale_max: float,
+        candidates: Tensor | None = None,
+        initial_depth: float | None = None,
     ):
         super().__init__()
         self.depth = nn.Conv2d(in_channels, num_candidates, 1)
@@ -162,6 +196,8 @@ class GaussianHeads(nn.Module):
             nn.init.zeros_(head.bias)
         with torch.no_grad():  # start near the identity rotation
             self.rotation.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+            if candidates is not None and initial_depth is not None:
+                self.depth.bias.copy_(depth_prior_logits(candidates, initial_depth))
 
     def forward(
         self, hidden: Tensor, colour_in: Tensor, cameras: Cameras, candidates: Tensor, batch: int

@@ -74,16 +74,17 @@ class GaussianGenerator(nn.Module):
             + 3
         )
         self.unet = GaussianUNet(in_channels, c.unet_channels, c.unet_channels[0])
+        candidates = inverse_depth_candidates(c.near, c.far, c.num_depth_candidates)
         self.heads = GaussianHeads(
             c.unet_channels[0],
             c.num_depth_candidates,
             c.feature_dim,
             scale_min=c.scale_min,
             scale_max=c.scale_max,
+            candidates=candidates,
+            initial_depth=c.initial_depth,
         )
-        self.register_buffer(
-            "candidates", inverse_depth_candidates(c.near, c.far, c.num_depth_candidates), persistent=False
-        )
+        self.register_buffer("candidates", candidates, persistent=False)
 
     def forward(
         self, images: Tensor, image_cameras: Cameras, backbone_features: Tensor | None = None

@@ -168,6 +168,52 @@ class Splat2BEVTransform(ViewTransform):
             notes["teacher_sha256"] = self.teacher.weights_sha256
         return notes
 
+    def after_stage(
+        self,
+        stage_name: str,
+        model,
+        batches,
+        out_dir=None,
+        *,
+        max_batches: int | None = None,
+        camera_names: list[str] | None = None,
+    ) -> dict[str, float]:
+        """What to report when a stage ends (for the trainer to call; it knows no Splat2BEV specifics).
+
+        After ``pretrain`` it returns the validation PSNR of the re-rendered views and depth
+        AbsRel / delta < 1.25 (``recon/psnr``, ``recon/abs_rel``, ``recon/delta1``); after every
+        stage it saves the pictures of the first batch under ``out_dir/<stage>/`` when given.
+
+        Args:
+            stage_name: the stage that just ended.
+            model: the ``BEVModel`` holding this transform.
+            batches: validation :class:`~bevkit.data.batch.Batch` es (an iterable, read once).
+            out_dir: folder of the pictures, or None for none.
+            max_batches: stop after this many batches.
+            camera_names: titles of the views in the pictures.
+        """
+        from .pictures import save_pictures
+        from .report import reconstruction_report
+
+        device = next(model.parameters()).device
+        batches = iter(batches)
+        first = next(batches, None)
+        if first is None:
+            return {}
+        metrics: dict[str, float] = {}
+        if stage_name == "pretrain":
+            import itertools
+
+            values = reconstruction_report(
+                model, itertools.chain([first], batches), device=device, max_batches=max_batches
+            )
+            metrics = {f"recon/{k}": v for k, v in values.items()}
+        if out_dir is not None:
+            from pathlib import Path
+
+            save_pictures(model, first.to(device), Path(out_dir) / stage_name, camera_names=camera_names)
+        return metrics
+
     # ------------------------------------------------------------------ forward
     def wants_reconstruction(self) -> bool:
         """Whether this forward pass computes the reconstruction losses (see the module docstring)."""
