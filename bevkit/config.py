@@ -74,6 +74,7 @@ class ModelConfig:
 @dataclass
 class TrainConfig:
     epochs: int = 6
+    optimizer: str = "adamw"  # "adamw" or "sgd" (momentum 0.9)
     lr: float = 2e-3
     weight_decay: float = 1e-4
     schedule: str = "onecycle"  # "onecycle", "cosine" or "constant"

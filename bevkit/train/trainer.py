@@ -247,7 +247,7 @@ class Trainer:
         cfg = self.cfg
         model = self.model
         param_groups = configure_stage(model, stage)
-        optimizer = torch.optim.AdamW(param_groups, weight_decay=cfg.train.weight_decay)
+        optimizer = _make_optimizer(param_groups, cfg.train)
         steps_per_epoch = self._steps_per_epoch()
         scheduler = _make_scheduler(optimizer, cfg.train, stage.epochs * steps_per_epoch)
         scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.amp_dtype == torch.float16)
@@ -443,6 +443,14 @@ def _seed_worker(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
+
+
+def _make_optimizer(param_groups, train_cfg):
+    if train_cfg.optimizer == "adamw":
+        return torch.optim.AdamW(param_groups, weight_decay=train_cfg.weight_decay)
+    if train_cfg.optimizer == "sgd":
+        return torch.optim.SGD(param_groups, momentum=0.9, weight_decay=train_cfg.weight_decay)
+    raise ValueError(f"train.optimizer={train_cfg.optimizer!r}; choose adamw or sgd")
 
 
 def _make_scheduler(optimizer, train_cfg, total_steps: int):
