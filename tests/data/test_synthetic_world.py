@@ -259,6 +259,9 @@ def test_map_expansion_loads_and_matches_the_scene(synth_world, synth_nusc):
                 "connectivity",
                 *layers,
             }
+            w, h = maps[loc].canvas_edge
+            xy = np.array([[n["x"], n["y"]] for n in maps[loc].node])
+            assert (xy >= 0).all() and (xy[:, 0] <= w).all() and (xy[:, 1] <= h).all()  # inside the canvas
         m = maps[loc]
         pose = synth_nusc.get(
             "ego_pose", synth_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"]
@@ -305,6 +308,18 @@ def test_images_show_the_painted_map(synth_world, synth_nusc):
     assert np.median(paint) > np.median(asphalt) + 60
 
 
+def test_distractors_are_unannotated_and_span_three_metres(synth_world, synth_nusc):
+    config = read_world_config(synth_world)
+    annotated = {inst["token"] for inst in synth_nusc.instance}
+    for index in range(config.num_scenes):
+        objects = build_scene(config, index).placed.objects
+        distractors = [ob for ob in objects if not ob.annotated]
+        heights = [float(ob.bounds[1][2]) for ob in distractors]
+        assert min(heights) < 3.0 < max(heights)
+        assert not any(ob.instance_token in annotated for ob in distractors)
+        assert {ob.instance_token for ob in objects if ob.annotated} & annotated
+
+
 # ------------------------------------------------------------------------------- determinism
 def test_same_seed_gives_the_same_world(tmp_path):
     args = dict(num_scenes=1, samples_per_scene=2, image_width=96, image_height=64, progress=False)
@@ -316,6 +331,14 @@ def test_same_seed_gives_the_same_world(tmp_path):
     assert a[f"{SYNTHETIC_VERSION}/sample_annotation.json"] != c.get(
         f"{SYNTHETIC_VERSION}/sample_annotation.json"
     )
+
+
+@pytest.mark.slow
+def test_worker_processes_write_the_same_bytes(tmp_path):
+    args = dict(num_scenes=2, samples_per_scene=2, image_width=96, image_height=64, seed=5, progress=False)
+    one = _tree_digest(generate_world(tmp_path / "one", workers=1, **args))
+    two = _tree_digest(generate_world(tmp_path / "two", workers=2, **args))
+    assert one == two
 
 
 # ------------------------------------------------------------------------------- errors and depth
