@@ -62,7 +62,7 @@ def _cmd_data_show(args) -> int:
     dataset = build_dataset(cfg, split, train=False, root=root, version=version)
     if not 0 <= args.index < len(dataset):
         raise IndexError(f"--index {args.index} is outside the {len(dataset)} samples of split {split!r}")
-    out = draw_sample(dataset[args.index], dataset.protocol, args.out)
+    out = draw_sample(dataset[args.index], dataset.protocol, args.out, grid=dataset.grid)
     print(f"bevkit data show: wrote {out}")
     return 0
 

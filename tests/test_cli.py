@@ -9,7 +9,8 @@ from bevkit.cli import main
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "bevkit", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "bevkit", *args], capture_output=True, text=True,
+                          timeout=300)
 
 
 def test_help_lists_commands():

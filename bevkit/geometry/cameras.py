@@ -172,7 +172,7 @@ class Cameras:
         return replace(self, intrinsics=S @ self.intrinsics, image_hw=(height, width))
 
     def project(self, points_ego: torch.Tensor):
-        """``points_ego [B, N, P, 3]`` (or ``[B, 1, P, 3]`` broadcast) to ``uv [B, N, P, 2]``, ``depth [B, N, P]``."""
+        """Ego points ``[B, N, P, 3]`` (or ``[B, 1, P, 3]``) to ``uv [B, N, P, 2]``, ``depth [B, N, P]``."""
         return project_points(points_ego, self.intrinsics, self.cam_to_ego)
 
     def unproject(self, depth: torch.Tensor) -> torch.Tensor:
