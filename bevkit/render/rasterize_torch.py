@@ -285,9 +285,10 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
     k12 = torch.stack([2 * qA * gx + qB, -qA])
     offset = torch.arange(BLOCK, device=device, dtype=torch.float64) - 0.5 * (BLOCK - 1)
     powers = torch.stack([offset, offset * offset], dim=1)
-    exponent = torch.addmm(k0.to(dtype)[None, :], powers.to(dtype), k12.to(dtype))  # [BLOCK, Q]
+    # float64: the expansion cancels terms up to ~25 to reach exponents near -5.
+    exponent = torch.addmm(k0[None, :], powers, k12)  # [BLOCK, Q]
 
-    alpha = _take(exponent.view(-1), flat).clamp_max_(LOG_ALPHA_MAX).exp_()
+    alpha = _take(exponent.view(-1), flat).clamp_max_(LOG_ALPHA_MAX).to(dtype).exp_()
     alpha.masked_fill_(alpha < ALPHA_MIN, 0.0)
     log_t = alpha.neg().log1p_()
     P = flat.numel()

@@ -51,7 +51,8 @@ def render_reference(means, covs, opacities, features, model, K, world_to_cam, w
                      background=None, near=0.01, far=1e10):
     """Render with gsplat's rules; returns ``features [H, W, C]``, ``depth [H, W]``, ``alpha [H, W]``, stats.
 
-    ``stats["stopped"]`` counts pixels where the early stop (T <= 1e-4) fired.
+    ``stats["stopped"]`` counts pixels where the early stop (T <= 1e-4) fired and
+    ``stats["pairs"]`` is the ``[H, W]`` number of Gaussians blended into each pixel.
     """
     means, covs = np.asarray(means, np.float64), np.asarray(covs, np.float64)
     opacities, features = np.asarray(opacities, np.float64), np.asarray(features, np.float64)
@@ -71,6 +72,7 @@ def render_reference(means, covs, opacities, features, model, K, world_to_cam, w
     done = np.zeros((height, width), dtype=bool)
     out = np.zeros((height, width, C))
     depth = np.zeros((height, width))
+    pairs = np.zeros((height, width), dtype=np.int64)
     for z, n, (uv, conic, _, _) in visible:
         dx, dy = uv[0] - px, uv[1] - py
         sigma = 0.5 * (conic[0] * dx * dx + conic[2] * dy * dy) + conic[1] * dx * dy
@@ -84,6 +86,42 @@ def render_reference(means, covs, opacities, features, model, K, world_to_cam, w
         out += w[..., None] * features[n]
         depth += w * z
         T = np.where(use, next_T, T)
+        pairs += use
     if background is not None:
         out += T[..., None] * np.asarray(background, np.float64)
-    return out, depth, 1.0 - T, {"stopped": int(done.sum()), "visible": len(visible)}
+    return out, depth, 1.0 - T, {"stopped": int(done.sum()), "visible": len(visible), "pairs": pairs}
+
+
+def random_scene(n, *, seed, dtype, camera="bev", opacity=(0.05, 0.95), channels=5, spread=30.0,
+                 scale=(0.25, 1.0)):
+    """Random Gaussians as torch tensors ``means [n, 3]``, ``quats [n, 4]``, ``scales [n, 3]``,
+    ``opacities [n]``, ``features [n, C]``.
+
+    ``camera="bev"``: ego-frame means over ``spread`` metres around the origin, between 1.5 m
+    below and 2.5 m above the ground (the BEV camera sits at 3 m). ``camera="pinhole"``: means
+    in front of an identity-pose camera, 2 to 10 m deep.
+    """
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    if camera == "bev":
+        xy = (torch.rand(n, 2, generator=g) - 0.5) * spread
+        z = torch.rand(n, 1, generator=g) * 4.0 - 1.5
+        means = torch.cat([xy, z], 1)
+    else:
+        means = torch.cat([(torch.rand(n, 2, generator=g) - 0.5) * 6.0, 2.0 + 8.0 * torch.rand(n, 1, generator=g)], 1)
+    scales = scale[0] + (scale[1] - scale[0]) * torch.rand(n, 3, generator=g)
+    quats = torch.randn(n, 4, generator=g)
+    opacities = opacity[0] + (opacity[1] - opacity[0]) * torch.rand(n, generator=g)
+    features = torch.randn(n, channels, generator=g)
+    return [t.to(dtype) for t in (means, quats, scales, opacities, features)]
+
+
+def covariances_of(quats, scales) -> np.ndarray:
+    """``R S S R^T`` per Gaussian, in numpy float64, with this module's own rotation code."""
+    q, s = np.asarray(quats, np.float64), np.asarray(scales, np.float64)
+    out = np.empty((q.shape[0], 3, 3))
+    for n in range(q.shape[0]):
+        M = quat_to_rotation(q[n]) * s[n][None, :]
+        out[n] = M @ M.T
+    return out
