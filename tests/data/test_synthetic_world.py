@@ -286,26 +286,66 @@ def test_map_expansion_loads_and_matches_the_scene(synth_world, synth_nusc):
     assert lanes_seen == len(synth_nusc.sample)
 
 
-def test_images_show_the_painted_map(synth_world, synth_nusc):
-    """Road paint seen in the front camera is bright where the map has a divider or crossing."""
-    config = read_world_config(synth_world)
-    sample = synth_nusc.sample[0]
-    spec = build_scene(config, _scene_index(synth_nusc, sample))
-    frame = spec.frame(0.0)
-    cam = spec.renderer.render_camera("CAM_FRONT", frame, shade=False)
-    sd = synth_nusc.get("sample_data", sample["data"]["CAM_FRONT"])
-    img = cv2.cvtColor(cv2.imread(str(synth_world / sd["filename"])), cv2.COLOR_BGR2GRAY).astype(np.float32)
-    road = cam.ids == 0
-    # Compare the ground label the renderer used (from the map geometry) with the JPEG brightness.
-    grid = spec.renderer.camera_grid("CAM_FRONT", frame.ego_to_global)
-    t = cam.depth[road]
-    gx = grid.origin[0] + t * grid.dx[road] - spec.placed.origin_xy[0]
-    gy = grid.origin[1] + t * grid.dy[road] - spec.placed.origin_xy[1]
-    c, s = math.cos(spec.placed.rotation), math.sin(spec.placed.rotation)
-    labels = spec.renderer.ground.lookup(c * gx + s * gy, -s * gx + c * gy)
-    paint, asphalt = img[road][labels >= 4], img[road][labels == 1]
-    assert paint.size > 50 and asphalt.size > 1000
-    assert np.median(paint) > np.median(asphalt) + 60
+def test_images_show_the_paint_of_the_devkit_map(synth_world, synth_nusc):
+    """Ground pixels, lifted with the exact depth and the devkit's calibration into the devkit's map mask:
+    stop lines and zebra crossings are bright in the JPEG, bare asphalt is dark."""
+    layers = ["drivable_area", "stop_line", "ped_crossing", "lane_divider", "road_divider", "carpark_area"]
+    values = {"stop_line": [], "ped_crossing": [], "asphalt": []}
+    maps = {}
+    for sample in synth_nusc.sample:
+        loc = synth_nusc.get("log", synth_nusc.get("scene", sample["scene_token"])["log_token"])["location"]
+        m = maps.setdefault(loc, NuScenesMap(str(synth_world), loc))
+        lidar = synth_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pose = synth_nusc.get("ego_pose", lidar["ego_pose_token"])
+        yaw = Quaternion(pose["rotation"]).yaw_pitch_roll[0]
+        # 0.1 m per cell; rows run along ego y (left), columns along ego x (forward), from -50 m.
+        mask = m.get_map_mask((*pose["translation"][:2], 100, 100), math.degrees(yaw), layers, (1000, 1000))
+        mask = {name: mask[k].astype(bool) for k, name in enumerate(layers)}
+        near_line = cv2.dilate(
+            (mask["lane_divider"] | mask["road_divider"]).astype(np.uint8), np.ones((9, 9))
+        )
+        shrink = {k: cv2.erode(v.astype(np.uint8), np.ones((3, 3))).astype(bool) for k, v in mask.items()}
+        asphalt = (
+            shrink["drivable_area"]
+            & ~near_line.astype(bool)
+            & ~cv2.dilate(
+                (mask["stop_line"] | mask["ped_crossing"] | mask["carpark_area"]).astype(np.uint8),
+                np.ones((9, 9)),
+            ).astype(bool)
+        )
+        ego_from_global = np.linalg.inv(transform_matrix(pose["translation"], Quaternion(pose["rotation"])))
+        for ch in CAMERA_CHANNELS:
+            sd = synth_nusc.get("sample_data", sample["data"][ch])
+            cs = synth_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            depth = load_exact_depth(exact_depth_path(synth_world, sd["filename"]))
+            gray = cv2.cvtColor(cv2.imread(str(synth_world / sd["filename"])), cv2.COLOR_BGR2GRAY)
+            cam_pose = synth_nusc.get("ego_pose", sd["ego_pose_token"])
+            cam_to_global = transform_matrix(cam_pose["translation"], Quaternion(cam_pose["rotation"])) @ (
+                transform_matrix(cs["translation"], Quaternion(cs["rotation"]))
+            )
+            rows, cols = np.nonzero(depth > 0)
+            rays = np.linalg.inv(np.array(cs["camera_intrinsic"])) @ np.stack(
+                [cols + 0.5, rows + 0.5, np.ones(rows.size)]
+            )
+            p_cam = rays * depth[rows, cols]
+            p_glob = cam_to_global[:3, :3] @ p_cam + cam_to_global[:3, 3:4]
+            on_ground = np.abs(p_glob[2]) < 0.02
+            p_ego = ego_from_global[:3, :3] @ p_glob[:, on_ground] + ego_from_global[:3, 3:4]
+            mr = np.floor((p_ego[1] + 50) * 10).astype(int)
+            mc = np.floor((p_ego[0] + 50) * 10).astype(int)
+            ok = (mr >= 0) & (mr < 1000) & (mc >= 0) & (mc < 1000)
+            g = gray[rows[on_ground][ok], cols[on_ground][ok]].astype(float)
+            mr, mc = mr[ok], mc[ok]
+            values["stop_line"].append(g[shrink["stop_line"][mr, mc]])
+            values["ped_crossing"].append(g[shrink["ped_crossing"][mr, mc]])
+            values["asphalt"].append(g[asphalt[mr, mc]])
+    v = {k: np.concatenate(x) for k, x in values.items()}
+    assert v["asphalt"].size > 10_000 and v["stop_line"].size + v["ped_crossing"].size > 200
+    dark = np.median(v["asphalt"])
+    if v["stop_line"].size > 100:
+        assert np.median(v["stop_line"]) > dark + 60
+    if v["ped_crossing"].size > 100:
+        assert np.percentile(v["ped_crossing"], 75) > dark + 60  # zebra bars cover half of the crossing
 
 
 def test_distractors_are_unannotated_and_span_three_metres(synth_world, synth_nusc):
