@@ -270,6 +270,9 @@ def _scene_slots(config: WorldConfig) -> list[tuple[str, tuple[float, float]]]:
 
 def build_scene(config: WorldConfig, index: int) -> SceneSpec:
     """Build scene ``index`` of a world (a pure function of the config's seed and sizes)."""
+    config.validate()
+    if not 0 <= index < config.num_scenes:
+        raise IndexError(f"scene index {index} is outside the {config.num_scenes} scenes of this world")
     location, center = _scene_slots(config)[index]
     layout_rng = np.random.default_rng([config.seed, index, 0])
     local = build_layout(layout_rng, config.samples_per_scene, location)
