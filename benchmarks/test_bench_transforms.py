@@ -11,14 +11,17 @@ Run: .venv/bin/pytest benchmarks/test_bench_transforms.py --benchmark-enable -q
 * Every registered transform (plugins included) behind the same backbone: forward latency and
   peak memory at 224x480, batch 1; and the training-step time of the whole BEVModel.
 
-Peak memory is the rise of the process's peak resident set (Linux ``VmHWM``, reset through
-``/proc/self/clear_refs``) over its resident set before the call; it is stored in each
-benchmark's ``extra_info["peak_rss_mb"]``.
+Peak memory (``extra_info["peak_mb"]``) is measured in a fresh process per case, see
+:func:`fresh_process_peak_mb`: what one run adds to the resident set, inputs and weights excluded.
 """
 
 from __future__ import annotations
 
 import gc
+import json
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -60,6 +63,24 @@ def nuscenes_rig(height: int, width: int) -> Cameras:
     )
 
 
+def fresh_process_peak_mb(case: str) -> float:
+    """Peak memory in MB (2**20 bytes) that one run of ``case`` adds, measured in a fresh process.
+
+    The child builds the case's inputs, reads its resident set, resets the peak counter
+    (``/proc/self/clear_refs``), runs the case once and reports ``VmHWM`` minus that resident
+    set: every temporary and output of the run, inputs and weights excluded. glibc is told to
+    serve every block over 64 kB by ``mmap``, so freed tensors leave the resident set at once
+    and the peak is not hidden by memory the allocator kept from setup.
+    """
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.run(
+        [sys.executable, __file__, "--peak", case], capture_output=True, text=True, env=env, timeout=1800
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"memory probe of {case!r} failed: {proc.stderr.strip()[-500:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])["peak_mb"]
+
+
 def _status_mb(field: str) -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -68,14 +89,15 @@ def _status_mb(field: str) -> float:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def peak_rss_mb(fn) -> float:
-    """Peak resident memory in MB that ``fn()`` adds to the process (Linux only)."""
+def _probe(case: str) -> None:
+    torch.set_num_threads(2)
+    run = CASES[case.split("|")[0]](*case.split("|")[1:])
     gc.collect()
     before = _status_mb("VmRSS")
     with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")  # reset VmHWM to the current RSS
-    fn()
-    return _status_mb("VmHWM") - before
+        f.write("5")  # reset VmHWM to the current resident set
+    run()
+    print(json.dumps({"case": case, "peak_mb": round(_status_mb("VmHWM") - before, 1)}))
 
 
 def registered_names() -> list[str]:
@@ -160,6 +182,12 @@ def grid_sample_lifting(features, cameras: Cameras, grid: BEVGrid, z_levels=8):
 
 
 # ------------------------------------------------------------------------- LSS pooling
+LSS_IMPLS = {
+    "bevkit": lambda d, c, cams, depths: voxel_pool(d, c, cams, depths, GRID),
+    "cumsum": lambda d, c, cams, depths: cumsum_trick_lift_splat(d, c, cams, depths, GRID),
+}
+
+
 def _lss_inputs(size: str):
     (H, W), (h, w) = LSS_SIZES[size]
     torch.manual_seed(0)
@@ -169,16 +197,8 @@ def _lss_inputs(size: str):
     return depth, context, nuscenes_rig(H, W).scaled(16), depths
 
 
-LSS_IMPLS = {
-    "bevkit": lambda d, c, cams, depths: voxel_pool(d, c, cams, depths, GRID),
-    "cumsum": lambda d, c, cams, depths: cumsum_trick_lift_splat(d, c, cams, depths, GRID),
-}
-
-
-@pytest.mark.parametrize("mode", ["forward", "forward_backward"])
-@pytest.mark.parametrize("size", list(LSS_SIZES))
-@pytest.mark.parametrize("impl", list(LSS_IMPLS))
-def test_bench_lss_lift_splat(benchmark, impl, size, mode):
+def lss_case(impl: str, size: str, mode: str):
+    """Geometry + lift + pooling, 6 cameras, D = 41, C = 64, 200 x 200; backbone excluded."""
     depth, context, cams, depths = _lss_inputs(size)
     fn = LSS_IMPLS[impl]
     grad = torch.randn(1, 64, *GRID.shape)
@@ -190,9 +210,18 @@ def test_bench_lss_lift_splat(benchmark, impl, size, mode):
             depth.grad = context.grad = None
         return bev
 
+    run.inputs = (depth, context, cams, depths)
+    return run
+
+
+@pytest.mark.parametrize("mode", ["forward", "forward_backward"])
+@pytest.mark.parametrize("size", list(LSS_SIZES))
+@pytest.mark.parametrize("impl", list(LSS_IMPLS))
+def test_bench_lss_lift_splat(benchmark, impl, size, mode):
+    run = lss_case(impl, size, mode)
     bev = benchmark.pedantic(run, rounds=7, warmup_rounds=2)
-    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(run), 1)
-    reference = LSS_IMPLS["bevkit" if impl == "cumsum" else "cumsum"](depth, context, cams, depths)
+    benchmark.extra_info["peak_mb"] = fresh_process_peak_mb(f"lss|{impl}|{size}|{mode}")
+    reference = LSS_IMPLS["bevkit" if impl == "cumsum" else "cumsum"](*run.inputs)
     assert bev.shape == (1, 64, 200, 200)
     # Both pool the same points; float rounding may put a point lying on a cell border in the neighbour.
     moved = ((bev - reference).abs() > 1e-3).float().mean().item()
@@ -207,11 +236,10 @@ SIMPLEBEV_IMPLS = {
 }
 
 
-@pytest.mark.parametrize("mode", ["forward", "forward_backward"])
-@pytest.mark.parametrize("impl", list(SIMPLEBEV_IMPLS))
-def test_bench_simplebev_lifting(benchmark, impl, mode):
+def simplebev_case(impl: str, mode: str):
+    """200 x 8 x 200 voxels, C = 128 at stride 8 of 224x480, 6 cameras, masked mean, Z into channels."""
     torch.manual_seed(0)
-    features = torch.randn(1, 6, 128, 28, 60, requires_grad=True)  # 224x480 at stride 8
+    features = torch.randn(1, 6, 128, 28, 60, requires_grad=True)
     cams = nuscenes_rig(224, 480).scaled(8)
     fn = SIMPLEBEV_IMPLS[impl]
 
@@ -222,8 +250,15 @@ def test_bench_simplebev_lifting(benchmark, impl, mode):
             features.grad = None
         return bev
 
+    return run
+
+
+@pytest.mark.parametrize("mode", ["forward", "forward_backward"])
+@pytest.mark.parametrize("impl", list(SIMPLEBEV_IMPLS))
+def test_bench_simplebev_lifting(benchmark, impl, mode):
+    run = simplebev_case(impl, mode)
     bev = benchmark.pedantic(run, rounds=3 if impl == "bevkit" else 2, warmup_rounds=1)
-    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(run), 1)
+    benchmark.extra_info["peak_mb"] = fresh_process_peak_mb(f"simplebev|{impl}|{mode}")
     assert bev.shape == (1, 8 * 128, 200, 200)
 
 
@@ -261,8 +296,7 @@ def _batch(B: int = 1) -> Batch:
     )
 
 
-@pytest.mark.parametrize("name", registered_names())
-def test_bench_transform_forward(benchmark, name):
+def transform_forward_case(name: str):
     """The view transform alone, inference, on the tiny backbone's features (6 x 64 x 28 x 60)."""
     model = _model(name).eval()
     batch = _batch()
@@ -282,30 +316,55 @@ def test_bench_transform_forward(benchmark, name):
         with torch.no_grad():
             return model.view_transform(inputs)
 
-    out = benchmark.pedantic(run, rounds=3, warmup_rounds=1)
-    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(run), 1)
-    assert out.bev.shape == (1, model.view_transform.out_channels, 200, 200)
+    run.out_channels = model.view_transform.out_channels
+    return run
 
 
-@pytest.mark.parametrize("name", registered_names())
-def test_bench_train_step(benchmark, name):
-    """One training step of the whole BEVModel (tiny backbone, BEV encoder width 64): forward, L_BEV
-    (+ the transform's own losses), backward, AdamW."""
+def train_step_case(name: str):
+    """One training step of the whole BEVModel (tiny backbone, BEV encoder width 64, 200 x 200): forward,
+    L_BEV (+ the transform's own losses, as its last stage's objective says), backward, AdamW."""
     model = _model(name).train()
     batch = _batch()
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-    stage_objective = model.view_transform.stages()[-1].objective  # the last (joint) stage's loss
+    objective = model.view_transform.stages()[-1].objective
 
     def step():
         optimizer.zero_grad(set_to_none=True)
         out = model(batch)
-        loss = bev_loss(out.preds, batch.targets)[0] if "bev" in stage_objective else 0.0
-        if "transform" in stage_objective and out.transform.losses:
+        loss = bev_loss(out.preds, batch.targets)[0] if "bev" in objective else 0.0
+        if "transform" in objective and out.transform.losses:
             loss = loss + sum(out.transform.losses.values())
         loss.backward()
         optimizer.step()
         return loss
 
+    return step
+
+
+@pytest.mark.parametrize("name", registered_names())
+def test_bench_transform_forward(benchmark, name):
+    run = transform_forward_case(name)
+    out = benchmark.pedantic(run, rounds=3, warmup_rounds=1)
+    benchmark.extra_info["peak_mb"] = fresh_process_peak_mb(f"forward|{name}")
+    assert out.bev.shape == (1, run.out_channels, 200, 200)
+
+
+@pytest.mark.parametrize("name", registered_names())
+def test_bench_train_step(benchmark, name):
+    step = train_step_case(name)
     loss = benchmark.pedantic(step, rounds=3, warmup_rounds=1)
-    benchmark.extra_info["peak_rss_mb"] = round(peak_rss_mb(step), 1)
+    benchmark.extra_info["peak_mb"] = fresh_process_peak_mb(f"train|{name}")
     assert torch.isfinite(loss)
+
+
+CASES = {
+    "lss": lss_case,
+    "simplebev": simplebev_case,
+    "forward": transform_forward_case,
+    "train": train_step_case,
+}
+
+if __name__ == "__main__":  # the child of fresh_process_peak_mb
+    if len(sys.argv) != 3 or sys.argv[1] != "--peak":
+        raise SystemExit("usage: python benchmarks/test_bench_transforms.py --peak CASE (see CASES)")
+    _probe(sys.argv[2])
