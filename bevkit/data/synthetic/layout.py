@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .objects import (
-    CATEGORY_SIZES,
     SceneObject,
     make_building,
     make_bush,
@@ -74,14 +73,14 @@ class Lane:
 
 @dataclass
 class SceneLayout:
-    """Everything of one scene, in the frame named by ``frame`` ('local' or 'global').
+    """Everything of one scene, in its local ``(u, v)`` frame or, after :meth:`to_global`, the map frame.
 
     Attributes:
         polygons, lines: map geometry (the map JSON and the ground texture are both made from them).
         paint: extra painted ground marks ``(kind, points [N, 2])``: lane dashes, divider
             stripes, zebra bars, carpark bay lines (all derived from the map geometry).
         objects: annotated objects and unannotated distractors.
-        ego: the ego's motion as a :class:`SceneObject` without parts of its own.
+        ego_start, ego_heading, ego_speed: the ego's straight motion (see :meth:`ego_pose`).
         extent: ``(u_min, u_max, v_min, v_max)`` of the local frame the layout covers.
         drive_side: 'right' or 'left'.
         description: a nuScenes-style scene description.
@@ -214,8 +213,6 @@ class _Builder:
         self.paint: list[tuple[str, np.ndarray]] = []
         self.objects: list[SceneObject] = []
         self.lanes: list[Lane] = []
-        # Axis-aligned keep-out rectangles (u0, u1, v0, v1) for objects placed so far.
-        self.occupied: list[tuple[float, float, float, float]] = []
         self.counter = 0
 
     # ---------------------------------------------------------------- helpers
@@ -227,29 +224,6 @@ class _Builder:
         k = self.key(layer)
         self.polygons.append(MapPolygon(layer, pts, attrs, k))
         return k
-
-    def free(self, rect, pad: float = 0.3) -> bool:
-        u0, u1, v0, v1 = rect
-        for a0, a1, b0, b1 in self.occupied:
-            if u0 - pad < a1 and u1 + pad > a0 and v0 - pad < b1 and v1 + pad > b0:
-                return False
-        return True
-
-    def claim(self, rect) -> None:
-        self.occupied.append(rect)
-
-    def static_rect(self, center, heading, size_wl) -> tuple[float, float, float, float]:
-        w, l = size_wl
-        c, s = abs(math.cos(heading)), abs(math.sin(heading))
-        hu, hv = (c * l + s * w) / 2, (s * l + c * w) / 2
-        return center[0] - hu, center[0] + hu, center[1] - hv, center[1] + hv
-
-    def swept_rect(self, start, heading, speed, max_travel, size_wl):
-        end_d = min(speed * self.duration, max_travel)
-        end = (start[0] + math.cos(heading) * end_d, start[1] + math.sin(heading) * end_d)
-        a = self.static_rect(start, heading, size_wl)
-        b = self.static_rect(end, heading, size_wl)
-        return min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])
 
     def add_object(self, ob: SceneObject) -> None:
         self.objects.append(ob)
@@ -756,7 +730,6 @@ def _place_carpark(b: _Builder, u0: float, u1: float, v_edge: float, side: float
                 )
             u += bay_w
         b.paint.append(("white", _rect(u - 0.06, u + 0.06, *sorted((v_near, v_far)))))
-    b.claim((u0, u1, *sorted((v_edge, v_edge + side * depth))))
 
 
 def _place_pedestrians(b: _Builder, strips, walk_w, cross, edge_l, edge_r, zebra_w) -> None:
@@ -932,6 +905,3 @@ def _in_carpark_front(pos, carparks) -> bool:
         if u0 - 1.0 <= pos[0] <= u1 + 1.0 and abs(pos[1] - v_edge) < 3.0:
             return True
     return False
-
-
-__all__ += ["CATEGORY_SIZES"]
