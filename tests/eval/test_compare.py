@@ -259,3 +259,43 @@ def test_keep_going_shows_a_failed_run_as_empty_cells_with_its_error(tiny_world,
     assert cell.value is None and cell.missing.startswith("run failed: DataError")
     assert "empty cell (-): run failed: DataError" in res.terminal
     assert json.loads((tmp_path / "results" / "compare" / "compare.json").read_text())["runs"][0]["error"]
+
+
+@pytest.mark.slow
+def test_splat2bev_ablation_runs_end_to_end_in_the_papers_layout(tiny_world, tmp_path):
+    overrides = [
+        f"data.root={tiny_world}",
+        *TINY,
+        "data.max_val_samples=1",
+        "transform.pretrain_epochs=1",
+        "transform.head_epochs=1",
+        "transform.joint_epochs=1",
+    ]
+    res = run_compare(
+        tasks="vehicle,ped,lane",
+        ablation="splat2bev",
+        sizes="96x160",
+        epochs=1,
+        max_steps_per_epoch=1,
+        overrides=overrides,
+        results_dir=tmp_path / "results",
+        runs_dir=tmp_path / "runs",
+        warmup=0,
+        runs=1,
+        measure_memory=False,
+        preview_samples=1,
+        progress=False,
+        reported=True,
+        log=lambda m: None,
+    )
+    actions = {r.spec.variant: r.action for r in res.runs}
+    assert (
+        actions["wo_joint"] == "evaluated" and actions["height_3"] == "reused"
+    )  # no extra training for either
+    assert all(a == "trained" for v, a in actions.items() if v not in ("wo_joint", "height_3"))
+    joint = {r.spec.variant: r.result["checkpoint"] for r in res.runs}
+    assert joint["wo_joint"]["stage"] == "head" and joint["full"]["stage"] == "joint"
+    modules, height = res.tables
+    assert [r.label for r in modules.rows] == ["Ours (full)", "w/o DINO", "w/o 3-stage", "w/o joint"]
+    assert [r.label for r in height.rows] == ["0 m", "3 m", "5 m"]
+    assert (tmp_path / "results" / "ablation-splat2bev" / "tables.tex").is_file()
