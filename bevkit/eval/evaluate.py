@@ -365,7 +365,10 @@ def _memory_probe(spec_path: str) -> None:
     torch.set_num_threads(int(spec["threads"]))
     import gc
 
-    import bevkit.transforms.bev_model  # noqa: F401 - imported before the baseline, like torch
+    import bevkit.transforms.bev_model  # noqa: F401 - code is imported before the baseline, like torch
+    from bevkit.transforms.registry import get_transform_class
+
+    get_transform_class(spec["config"]["transform_name"])  # its module too: code is not the model's memory
 
     gc.collect()
     baseline_kb = _read_status_kb("VmRSS")
