@@ -8,8 +8,9 @@ Run: .venv/bin/pytest benchmarks/test_bench_transforms.py --benchmark-enable -q
 * Simple-BEV lifting (200 x 8 x 200 voxels, C = 128 at stride 8, 6 cameras, masked mean, Z into
   channels): bevkit's sparse operator against the straightforward ``grid_sample`` of every voxel
   in every camera.
-* Every registered transform (plugins included) behind the same backbone: forward latency and
-  peak memory at 224x480, batch 1; and the training-step time of the whole BEVModel.
+* Every registered transform (plugins included) behind the same backbone at 224x480, batch 1:
+  the transform's forward latency and peak memory, the whole BEVModel's, and the training-step
+  time of the whole BEVModel.
 
 Peak memory (``extra_info["peak_mb"]``) is measured in a fresh process per case, see
 :func:`fresh_process_peak_mb`: what one run adds to the resident set, inputs and weights excluded.
@@ -320,6 +321,18 @@ def transform_forward_case(name: str):
     return run
 
 
+def model_forward_case(name: str):
+    """The whole BEVModel (tiny backbone, transform, BEV encoder width 64, one head), inference."""
+    model = _model(name).eval()
+    batch = _batch()
+
+    def run():
+        with torch.no_grad():
+            return model(batch)
+
+    return run
+
+
 def train_step_case(name: str):
     """One training step of the whole BEVModel (tiny backbone, BEV encoder width 64, 200 x 200): forward,
     L_BEV (+ the transform's own losses, as its last stage's objective says), backward, AdamW."""
@@ -350,6 +363,14 @@ def test_bench_transform_forward(benchmark, name):
 
 
 @pytest.mark.parametrize("name", registered_names())
+def test_bench_model_forward(benchmark, name):
+    run = model_forward_case(name)
+    out = benchmark.pedantic(run, rounds=3, warmup_rounds=1)
+    benchmark.extra_info["peak_mb"] = fresh_process_peak_mb(f"model|{name}")
+    assert out.preds["vehicle"]["seg"].shape == (1, 1, 200, 200)
+
+
+@pytest.mark.parametrize("name", registered_names())
 def test_bench_train_step(benchmark, name):
     step = train_step_case(name)
     loss = benchmark.pedantic(step, rounds=3, warmup_rounds=1)
@@ -361,6 +382,7 @@ CASES = {
     "lss": lss_case,
     "simplebev": simplebev_case,
     "forward": transform_forward_case,
+    "model": model_forward_case,
     "train": train_step_case,
 }
 
