@@ -46,7 +46,7 @@ def _cmd_data_synth(args) -> int:
 
     out = generate_world(args.out, num_scenes=args.scenes, samples_per_scene=args.samples, seed=args.seed,
                          image_width=args.width, image_height=args.height, overwrite=args.overwrite,
-                         progress=not args.quiet)
+                         val_fraction=args.val_fraction, workers=args.workers, progress=not args.quiet)
     print(f"bevkit data synth: wrote {args.scenes} scenes x {args.samples} samples to {out}")
     return 0
 
@@ -106,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--width", type=int, default=800, help="camera image width in pixels")
     p.add_argument("--height", type=int, default=450, help="camera image height in pixels")
+    p.add_argument("--val-fraction", type=float, default=0.25, help="share of scenes in the val split")
+    p.add_argument("--workers", type=int, default=None, help="processes rendering scenes (default: CPUs)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing world at --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_data_synth)
