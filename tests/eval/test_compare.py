@@ -299,3 +299,25 @@ def test_splat2bev_ablation_runs_end_to_end_in_the_papers_layout(tiny_world, tmp
     assert [r.label for r in modules.rows] == ["Ours (full)", "w/o DINO", "w/o 3-stage", "w/o joint"]
     assert [r.label for r in height.rows] == ["0 m", "3 m", "5 m"]
     assert (tmp_path / "results" / "ablation-splat2bev" / "tables.tex").is_file()
+
+
+def test_a_task_the_dataset_has_no_targets_for_stops_compare_before_training(tiny_world, tmp_path):
+    import shutil
+
+    world = tmp_path / "no_maps"
+    shutil.copytree(
+        tiny_world, world, ignore=shutil.ignore_patterns("expansion")
+    )  # a world without map layers
+    with pytest.raises(DataError) as err:
+        run_compare(
+            tasks="vehicle,lane",
+            transforms="lss",
+            sizes="96x160",
+            overrides=[f"data.root={world}", *TINY],
+            results_dir=tmp_path / "results",
+            runs_dir=tmp_path / "runs",
+            progress=False,
+            log=lambda m: None,
+        )
+    assert "map expansion file" in str(err.value) and "drop the map tasks ['lane']" in str(err.value)
+    assert "\n" not in str(err.value) and not (tmp_path / "runs").exists()
