@@ -58,6 +58,8 @@ def ground_depth(cameras: Cameras, max_depth: float = 60.0) -> tuple[torch.Tenso
 #: A Splat2BEV config small enough for unit tests (2 cameras of 64 x 96).
 SMALL_CONFIG = dict(
     feature_dim=8,
+    image_scale=1.0,
+    render_stride=4,
     multiview_channels=16,
     attention_heads=2,
     attention_window=4,

@@ -238,3 +238,55 @@ def test_gaussian_heads_start_at_input_colour_and_bound_offsets_and_scales():
     footprint = 0.1 * g.depth.view(-1).double() / f
     assert (eig / footprint[:, None]).min() >= 0.5 - 1e-4
     assert (eig / footprint[:, None]).max() <= 15.0 + 1e-3
+
+
+def test_plane_sweep_depth_chunks_and_checkpointing_change_nothing(monkeypatch):
+    import bevkit.transforms.splat2bev.multiview as mv
+
+    torch.manual_seed(5)
+    cams = _stereo_rig()
+    depths = torch.tensor([2.0, 3.0, 4.0, 6.0, 9.0], dtype=torch.float64)
+    nb = torch.tensor([[[1], [0]]])
+    feats = torch.randn(1, 2, 4, 16, 24, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(1, 2, 5, 16, 24, dtype=torch.float64)
+    cost, _ = plane_sweep_cost_volume(feats, cams, depths, nb)
+    (grad,) = torch.autograd.grad((cost * weight).sum(), feats)
+    monkeypatch.setattr(mv, "_COST_CHUNK_ELEMENTS", 2 * 4 * 16 * 24 * 2)  # two depths per chunk
+    cost_c, _ = plane_sweep_cost_volume(feats, cams, depths, nb)
+    (grad_c,) = torch.autograd.grad((cost_c * weight).sum(), feats)
+    torch.testing.assert_close(cost_c, cost, rtol=0, atol=1e-12)
+    torch.testing.assert_close(grad_c, grad, rtol=0, atol=1e-12)
+
+
+def test_generator_on_resized_images_keeps_means_on_the_original_cameras():
+    import warnings
+
+    from s2b_helpers import SMALL_CONFIG, small_batch
+
+    from bevkit.geometry import BEVGrid
+    from bevkit.transforms.base import TransformInputs
+    from bevkit.transforms.splat2bev import Splat2BEVTransform
+
+    torch.manual_seed(6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        vt = Splat2BEVTransform(
+            dict(SMALL_CONFIG, image_scale=0.5, use_backbone_features=False), in_channels=1, grid=BEVGrid()
+        )
+    batch = small_batch(image_hw=(64, 128), cameras=(0, 1, 5))
+    inputs = TransformInputs(
+        features=torch.zeros(1, 3, 1, 8, 16),
+        cameras=batch.cameras.scaled(8),
+        image_cameras=batch.cameras,
+        grid=BEVGrid(),
+        images=batch.images,
+    )
+    with torch.no_grad():
+        g, _ = vt.generate(inputs)
+    # 64 x 128 resized to 32 x 64, Gaussians on its 1/4 grid: 8 x 16 per camera, i.e. stride 8 of the input.
+    assert g.grid_hw == (8, 16) and g.means.shape == (1, 3 * 8 * 16, 3)
+    uv, z = batch.cameras.scaled(8).project(g.means.view(1, 3, -1, 3))
+    jj, ii = np.meshgrid(np.arange(16) + 0.5, np.arange(8) + 0.5)
+    centres = torch.tensor(np.stack([jj, ii], -1).reshape(-1, 2), dtype=torch.float32)
+    assert (uv - centres).abs().max() <= 0.5 + 1e-3
+    torch.testing.assert_close(z, g.depth.view(1, 3, -1), rtol=1e-4, atol=1e-4)

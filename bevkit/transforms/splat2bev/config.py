@@ -25,6 +25,8 @@ class Splat2BEVConfig:
 
     Generator:
         feature_dim: ``C``, channels of the feature vector ``f_j`` of every Gaussian.
+        image_scale: the generator sees the images resized by this factor (0.5 on CPU: 112 x 240 for
+            224 x 480 inputs); every stride below is relative to that resized image.
         gaussian_stride: 4 = one Gaussian per pixel of the 1/4-resolution grid; 1 = full resolution.
         num_depth_candidates: ``D`` plane-sweep candidates, spaced linearly in inverse depth.
         near, far: z-depth range of the candidates in metres.
@@ -40,7 +42,7 @@ class Splat2BEVConfig:
         monocular_weights: a local Depth Anything V2, DINOv2 (Meta format) or timm checkpoint, or None.
         monocular_layers: ViT blocks taken as intermediate layers; empty = the preset's
             (``[2, 5, 8, 11]`` for vits14).
-        monocular_input_scale: the ViT sees the images resized by this factor.
+        monocular_input_scale: the ViT sees the generator's images resized by this factor.
         monocular_channels: channels of the monocular features after their 1 x 1 projection.
         use_backbone_features: concatenate the shared image backbone's features into the U-Net input.
         unet_channels: channels of the U-Net levels, finest first.
@@ -49,7 +51,8 @@ class Splat2BEVConfig:
 
     Pre-training:
         reconstruction: ``"auto"``, ``"always"`` or ``"never"`` (see :data:`RECONSTRUCTION_MODES`).
-        render_stride: the input views are re-rendered at ``1 / render_stride`` of the image size.
+        render_stride: the input views are re-rendered at ``1 / render_stride`` of the input image size
+            (not the generator's resized one).
         distill: distil a frozen DINO teacher into the Gaussian features (needs ``teacher_weights``).
         teacher_weights: a local DINOv2 ViT-S/14 checkpoint (Meta or timm format), or None (no distillation).
         teacher_preset: architecture of the teacher, ``"vits14"`` (``"tiny"`` only for tests).
@@ -75,6 +78,7 @@ class Splat2BEVConfig:
 
     # ------------------------------------------------------------------ generator
     feature_dim: int = 32
+    image_scale: float = 0.5
     gaussian_stride: int = 4
     num_depth_candidates: int = 32
     near: float = 1.0
@@ -90,7 +94,7 @@ class Splat2BEVConfig:
     monocular_preset: str = "tiny"
     monocular_weights: str | None = None
     monocular_layers: list[int] = field(default_factory=list)
-    monocular_input_scale: float = 0.5
+    monocular_input_scale: float = 1.0
     monocular_channels: int = 32
     use_backbone_features: bool = True
     unet_channels: list[int] = field(default_factory=lambda: [32, 48, 64])
@@ -98,7 +102,7 @@ class Splat2BEVConfig:
     scale_max: float = 15.0
     # ------------------------------------------------------------------ pre-training
     reconstruction: str = "auto"
-    render_stride: int = 4
+    render_stride: int = 8
     distill: bool = True
     teacher_weights: str | None = None
     teacher_preset: str = "vits14"
@@ -127,6 +131,8 @@ class Splat2BEVConfig:
     PRESETS: ClassVar[dict[str, list[str]]] = {
         "cpu": [
             "feature_dim=32",
+            "image_scale=0.5",
+            "render_stride=8",
             "monocular_preset=tiny",
             "cost_volume_stride=8",
             "num_depth_candidates=32",
@@ -136,6 +142,8 @@ class Splat2BEVConfig:
         ],
         "paper": [
             "feature_dim=128",
+            "image_scale=1.0",
+            "render_stride=4",
             "multiview_channels=128",
             "attention_blocks=6",
             "attention_heads=4",
@@ -143,7 +151,6 @@ class Splat2BEVConfig:
             "matching_channels=128",
             "num_depth_candidates=128",
             "monocular_preset=vits14",
-            "monocular_input_scale=1.0",
             "monocular_channels=128",
             "unet_channels=[128,128,256,256]",
             "pretrain_epochs=10",
@@ -172,6 +179,7 @@ class Splat2BEVConfig:
             self.near < self.initial_depth < self.far,
             f"initial_depth must lie in (near, far) = ({self.near}, {self.far}), got {self.initial_depth}",
         )
+        need(0 < self.image_scale <= 1, f"image_scale must be in (0, 1], got {self.image_scale}")
         need(
             self.cost_volume_stride in (4, 8),
             f"cost_volume_stride must be 4 or 8, got {self.cost_volume_stride}",

@@ -91,14 +91,23 @@ class GaussianGenerator(nn.Module):
     ) -> tuple[Gaussians, dict[str, Tensor]]:
         """
         Args:
-            images: ``[B, N, 3, H, W]`` in [0, 1] (cam).
+            images: ``[B, N, 3, H, W]`` in [0, 1] (cam); resized by ``config.image_scale`` first.
             image_cameras: the rig at ``(H, W)``.
             backbone_features: ``[B, N, C_b, h_b, w_b]`` shared backbone features, if used.
 
         Returns:
-            The Gaussians and diagnostics ``{"seen": [B, N, 1, H/4, W/4]}`` (how much of each
-            pixel's ray the ring neighbours see).
+            The Gaussians and diagnostics ``{"seen": [B, N, 1, h, w]}`` (how much of each
+            pixel's ray the ring neighbours see, on the 1/4 grid of the generator's input).
         """
+        scale = self.config.image_scale
+        if scale != 1.0:
+            # The generator works on resized images: every map and the Gaussian grid shrink with them.
+            H0, W0 = images.shape[-2:]
+            size = (round(H0 * scale), round(W0 * scale))
+            images = F.interpolate(
+                images.flatten(0, 1), size=size, mode="bilinear", align_corners=False, antialias=True
+            ).unflatten(0, images.shape[:2])
+            image_cameras = image_cameras.resized(*size)
         B, N, _, H, W = images.shape
         mv = self.multiview(images, image_cameras, self.candidates)
         feats = mv["features"]  # [B, N, C, h, w] at 1/4

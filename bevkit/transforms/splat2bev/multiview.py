@@ -15,6 +15,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from bevkit.geometry import Cameras, invert_rigid, pixel_centers
 
@@ -28,6 +29,8 @@ __all__ = [
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# Elements of one sampled block of the plane sweep (16 M floats = 64 MB).
+_COST_CHUNK_ELEMENTS = 1 << 24
 
 
 def inverse_depth_candidates(near: float, far: float, count: int, device=None, dtype=torch.float32) -> Tensor:
@@ -111,20 +114,36 @@ def plane_sweep_cost_volume(features: Tensor, cameras: Cameras, depths: Tensor, 
     grid = torch.stack([2.0 * u / w - 1.0, 2.0 * v / h - 1.0], dim=-1)  # align_corners=False
     grid = torch.where(inside.unsqueeze(-1), grid, torch.full_like(grid, -2.0))  # outside -> zeros padding
     feats_nb = _gather_views(features, neighbours).reshape(B * N * K, C, h, w)
-    sampled = F.grid_sample(
-        feats_nb,
-        grid.reshape(B * N * K, D * h, w, 2),
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=False,
-    )  # [BNK, C, D*h, w]
-    sampled = sampled.view(B, N, K, C, D, h, w)
-    cost = (sampled * features.view(B, N, 1, C, 1, h, w)).sum(3) / math.sqrt(C)  # [B, N, K, D, h, w]
+    grid = grid.reshape(B * N * K, D, h, w, 2)
+    # Depth chunks bound the sampled [B N K, C, d, h, w] block; with grad they are recomputed in the
+    # backward pass (checkpointing) instead of kept, so memory does not grow with D.
+    chunk = max(1, _COST_CHUNK_ELEMENTS // max(1, B * N * K * C * h * w))
+    checkpointed = torch.is_grad_enabled() and (features.requires_grad or feats_nb.requires_grad)
+    parts = []
+    for d0 in range(0, D, chunk):
+        g = grid[:, d0 : d0 + chunk]
+        if checkpointed:
+            parts.append(checkpoint(_correlate, feats_nb, features, g, use_reentrant=False))
+        else:
+            parts.append(_correlate(feats_nb, features, g))
+    cost = torch.cat(parts, dim=3)  # [B, N, K, D, h, w]
     valid = inside.view(B, N, K, D, h, w).to(dt)
     count = valid.sum(2)
     cost = (cost * valid).sum(2) / count.clamp_min(1.0)
     seen = valid.amax(3).mean(2, keepdim=True)  # [B, N, 1, h, w]
     return cost, seen
+
+
+def _correlate(feats_nb: Tensor, features: Tensor, grid: Tensor) -> Tensor:
+    """Neighbour features ``[BNK, C, h, w]`` sampled at ``grid [BNK, d, h, w, 2]``, dotted with ``features
+    [B, N, C, h, w]`` and divided by ``sqrt(C)``: ``[B, N, K, d, h, w]``."""
+    B, N, C, h, w = features.shape
+    M, d = grid.shape[:2]
+    K = M // (B * N)
+    sampled = F.grid_sample(
+        feats_nb, grid.reshape(M, d * h, w, 2), mode="bilinear", padding_mode="zeros", align_corners=False
+    ).view(B, N, K, C, d, h, w)
+    return (sampled * features.view(B, N, 1, C, 1, h, w)).sum(3) / math.sqrt(C)
 
 
 def window_self_attention(x: Tensor, attention: nn.MultiheadAttention, window: int, shift: int = 0) -> Tensor:
