@@ -3,8 +3,9 @@
 The rules are gsplat 1.5.3's (``fully_fused_projection``): the 2D covariance is
 ``J W Sigma W^T J^T`` plus ``eps2d`` on both diagonal entries, the conic is its inverse,
 the radius is ``ceil(3.33 sqrt(diag))`` per axis, and a Gaussian is culled when its depth
-is outside ``(near, far)``, its blurred 2D covariance has ``det <= 0``, its opacity is below
-1/255 or its 3.33-sigma box misses the image.
+is outside ``(near, far)``, its blurred 2D covariance is not positive definite (gsplat
+tests ``det <= 0``; a negative-definite input is culled too rather than giving NaN), its
+opacity is below 1/255 or its 3.33-sigma box misses the image.
 """
 
 from __future__ import annotations
@@ -106,7 +107,9 @@ def project_gaussians(means: torch.Tensor, covariances: torch.Tensor, camera: Pi
     cov2d = J @ cov_c @ J.transpose(-1, -2) + eps2d * torch.eye(2, dtype=dtype, device=means.device)
     det = cov2d[:, 0, 0] * cov2d[:, 1, 1] - cov2d[:, 0, 1] * cov2d[:, 1, 0]
     finite = torch.isfinite(cov2d).flatten(1).all(dim=1) & torch.isfinite(det)
-    valid = in_depth & (det > 0) & finite
+    # det > 0 is gsplat's test; a positive diagonal also culls negative-definite inputs,
+    # whose footprint would otherwise be NaN.
+    valid = in_depth & (det > 0) & (cov2d[:, 0, 0] > 0) & finite
     det_safe = torch.where(valid, det, torch.ones_like(det))
     conics = torch.stack([cov2d[:, 1, 1] / det_safe,
                           -0.5 * (cov2d[:, 0, 1] + cov2d[:, 1, 0]) / det_safe,

@@ -159,22 +159,22 @@ class _Ellipses:
 
 
 def _chunk_bounds(estimate: torch.Tensor, budget: int) -> list[tuple[int, int]]:
-    """Split ``[0, M)`` into consecutive ranges whose summed estimate stays near ``budget``."""
+    """Split ``[0, M)`` into consecutive ranges whose summed estimate is at most ``budget``.
+
+    A range holds a single Gaussian when that Gaussian alone exceeds the budget.
+    """
     M = estimate.numel()
     if M == 0:
         return []
-    total = float(estimate.sum())
-    if total <= budget:
+    cum = torch.cumsum(estimate.double(), 0).cpu()
+    if float(cum[-1]) <= budget:
         return [(0, M)]
-    cum = torch.cumsum(estimate, 0)
-    marks = torch.arange(1, int(total // budget) + 1, dtype=cum.dtype, device=cum.device) * budget
-    cuts = torch.searchsorted(cum, marks).tolist()
-    bounds, start = [], 0
-    for cut in cuts + [M]:
-        stop = max(min(cut, M), start + 1)
-        if start < M:
-            bounds.append((start, stop))
-            start = stop
+    bounds, start, before = [], 0, 0.0
+    while start < M:
+        stop = int(torch.searchsorted(cum, torch.tensor([before + budget], dtype=cum.dtype), right=True))
+        stop = max(stop, start + 1)
+        bounds.append((start, stop))
+        start, before = stop, float(cum[stop - 1])
     return bounds
 
 
@@ -435,6 +435,8 @@ def rasterize_sorted(means2d: torch.Tensor, conics: torch.Tensor, opacities: tor
         ``[H, W, C]``, ``sum_k alpha_k T_k features_k`` per pixel; differentiable in all four.
     """
     if means2d.shape[0] == 0:
-        return features.new_zeros(height, width, features.shape[1])
+        # Sums over zero Gaussians keep the (empty) inputs in the graph, so backward still runs.
+        link = features.sum(0) + (means2d.sum() + conics.sum() + opacities.sum())
+        return features.new_zeros(height, width, features.shape[1]) + link
     return _BlendGaussians.apply(means2d.contiguous(), conics.contiguous(), opacities.contiguous(),
                                  features.contiguous(), int(height), int(width), int(pair_budget))
