@@ -16,7 +16,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bevkit.config import build_config, config_to_dict
-from bevkit.eval.results import ResultError, load_result, result_path, run_key, write_json_atomic
+from bevkit.eval.results import (
+    ResultError,
+    load_result,
+    readable_by_all,
+    result_path,
+    run_key,
+    write_json_atomic,
+)
 
 from .grid import (
     PAPER_SIZES,
@@ -65,6 +72,7 @@ def _write_text_atomic(path: Path, text: str) -> Path:
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
+        readable_by_all(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -22,7 +22,7 @@ from bevkit.data.protocol import CAMERAS, MAP_TASKS
 from bevkit.data.visualize import CAMERA_LAYOUT, TASK_COLORS, bev_overlay
 from bevkit.geometry import BEVGrid
 
-from .results import visibility_key
+from .results import readable_by_all, visibility_key
 
 __all__ = [
     "PREVIEW_FORMAT",
@@ -53,6 +53,7 @@ def _save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
     try:
         with os.fdopen(fd, "wb") as fh:
             fig.savefig(fh, format=(path.suffix.lstrip(".") or "png"), dpi=dpi)
+        readable_by_all(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -103,6 +104,7 @@ def save_preview(
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez_compressed(fh, **arrays)
+        readable_by_all(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

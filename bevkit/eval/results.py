@@ -53,6 +53,7 @@ __all__ = [
     "validate_result",
     "write_result",
     "write_json_atomic",
+    "readable_by_all",
     "load_result",
     "load_results",
     "code_version",
@@ -234,6 +235,13 @@ def _json_safe(obj):
     return obj
 
 
+def readable_by_all(tmp: str | Path) -> None:
+    """Give a ``mkstemp`` file (mode 0600) the permissions a plain ``open`` would, under the umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
+
+
 def write_json_atomic(path: str | Path, obj) -> Path:
     """Write ``obj`` as JSON to ``path`` via a temporary file in the same folder and ``os.replace``."""
     path = Path(path)
@@ -245,6 +253,7 @@ def write_json_atomic(path: str | Path, obj) -> Path:
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())
+        readable_by_all(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -64,6 +64,9 @@ def test_round_trip_and_nan_becomes_null(tmp_path):
     assert back["iou"]["vehicle"]["min_vis=1"]["iou@0.5"] == 0.25 and back["params"] == 123
     assert back["path"] == str(path)
     assert [x["transform"] for x in load_results(tmp_path)] == ["lss"]
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask  # as readable as a plain open() would make it
 
 
 def test_write_is_atomic(tmp_path, monkeypatch):
