@@ -130,13 +130,13 @@ def _render_one_torch(means, opacities, features, camera, width, height, covaria
     depth = torch.index_select(proj.depths, 0, idx)
     stacked = torch.cat([torch.index_select(features, 0, idx), depth[:, None], torch.ones_like(depth)[:, None]],
                         dim=1)
-    out = rasterize_sorted(torch.index_select(proj.means2d, 0, idx), torch.index_select(proj.conics, 0, idx),
-                           torch.index_select(opacities, 0, idx), stacked, height, width, pair_budget=pair_budget)
-    alpha = out[..., C + 1]
-    feats = out[..., :C]
+    feats, depth_img, alpha_img = rasterize_sorted(
+        torch.index_select(proj.means2d, 0, idx), torch.index_select(proj.conics, 0, idx),
+        torch.index_select(opacities, 0, idx), stacked, height, width, pair_budget=pair_budget, splits=(C, 1, 1))
+    alpha = alpha_img[..., 0]
     if background is not None:
         feats = feats + (1.0 - alpha)[..., None] * background
-    return RenderOutput(features=feats, depth=out[..., C], alpha=alpha)
+    return RenderOutput(features=feats, depth=depth_img[..., 0], alpha=alpha)
 
 
 def rasterize_gaussians(means: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,

@@ -75,20 +75,23 @@ def project_gaussians(means: torch.Tensor, covariances: torch.Tensor, camera: Pi
     ``opacities [N]``, when given, adds gsplat's opacity cull (``< 1/255``).
     """
     dtype = means.dtype
+    N = means.shape[0]
     W2C = camera.world_to_cam.to(device=means.device, dtype=dtype)
     R, t = W2C[:3, :3], W2C[:3, 3]
     means_c = means @ R.T + t
     sym = 0.5 * (covariances + covariances.transpose(-1, -2))
-    cov_c = R @ sym @ R.T
+    # R S R^T as one linear map on the nine entries (kron(R, R)), a single small GEMM.
+    cov_c = (sym.reshape(N, 9) @ torch.kron(R, R).T).reshape(N, 3, 3)
+    c00, c01, c02 = cov_c[:, 0, 0], cov_c[:, 0, 1], cov_c[:, 0, 2]
+    c11, c12, c22 = cov_c[:, 1, 1], cov_c[:, 1, 2], cov_c[:, 2, 2]
     x, y, z = means_c.unbind(-1)
     in_depth = (z > near) & (z < far)
 
     K = camera.intrinsics.to(device=means.device, dtype=dtype)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    zeros = torch.zeros_like(z)
     if isinstance(camera, OrthoCamera):
         means2d = torch.stack([fx * x + cx, fy * y + cy], dim=-1)
-        J = torch.stack([fx + zeros, zeros, zeros, zeros, fy + zeros, zeros], dim=-1).reshape(-1, 2, 3)
+        s00, s01, s11 = fx * fx * c00, fx * fy * c01, fy * fy * c11
     elif isinstance(camera, PinholeCamera):
         z_safe = torch.where(in_depth, z, torch.ones_like(z))
         means2d = torch.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], dim=-1)
@@ -99,24 +102,27 @@ def project_gaussians(means: torch.Tensor, covariances: torch.Tensor, camera: Pi
         lim_y_pos, lim_y_neg = (height - cy) / fy + 0.3 * tan_fovy, cy / fy + 0.3 * tan_fovy
         tx = z_safe * torch.clamp(x / z_safe, min=-lim_x_neg, max=lim_x_pos)
         ty = z_safe * torch.clamp(y / z_safe, min=-lim_y_neg, max=lim_y_pos)
-        J = torch.stack([fx / z_safe, zeros, -fx * tx / z_safe ** 2,
-                         zeros, fy / z_safe, -fy * ty / z_safe ** 2], dim=-1).reshape(-1, 2, 3)
+        # J = [[ja, 0, jb], [0, jd, je]]; J C J^T written out.
+        ja, jb = fx / z_safe, -fx * tx / z_safe ** 2
+        jd, je = fy / z_safe, -fy * ty / z_safe ** 2
+        s00 = ja * ja * c00 + 2 * ja * jb * c02 + jb * jb * c22
+        s01 = ja * jd * c01 + ja * je * c02 + jb * jd * c12 + jb * je * c22
+        s11 = jd * jd * c11 + 2 * jd * je * c12 + je * je * c22
     else:
         raise TypeError(f"camera must be a PinholeCamera or an OrthoCamera, got {type(camera).__name__}")
 
-    cov2d = J @ cov_c @ J.transpose(-1, -2) + eps2d * torch.eye(2, dtype=dtype, device=means.device)
-    det = cov2d[:, 0, 0] * cov2d[:, 1, 1] - cov2d[:, 0, 1] * cov2d[:, 1, 0]
-    finite = torch.isfinite(cov2d).flatten(1).all(dim=1) & torch.isfinite(det)
+    s00, s11 = s00 + eps2d, s11 + eps2d
+    cov2d = torch.stack([s00, s01, s01, s11], dim=-1).reshape(N, 2, 2)
+    det = s00 * s11 - s01 * s01
+    finite = torch.isfinite(s00) & torch.isfinite(s01) & torch.isfinite(s11) & torch.isfinite(det)
     # det > 0 is gsplat's test; a positive diagonal also culls negative-definite inputs,
     # whose footprint would otherwise be NaN.
-    valid = in_depth & (det > 0) & (cov2d[:, 0, 0] > 0) & finite
+    valid = in_depth & (det > 0) & (s00 > 0) & finite
     det_safe = torch.where(valid, det, torch.ones_like(det))
-    conics = torch.stack([cov2d[:, 1, 1] / det_safe,
-                          -0.5 * (cov2d[:, 0, 1] + cov2d[:, 1, 0]) / det_safe,
-                          cov2d[:, 0, 0] / det_safe], dim=-1)
+    conics = torch.stack([s11 / det_safe, -s01 / det_safe, s00 / det_safe], dim=-1)
 
     with torch.no_grad():
-        diag = torch.stack([cov2d[:, 0, 0], cov2d[:, 1, 1]], dim=-1)
+        diag = torch.stack([s00, s11], dim=-1)
         diag = torch.where(valid[:, None], diag, torch.zeros_like(diag)).clamp_min(0)
         # Clamped before the int cast so an absurd footprint cannot overflow int32.
         radius = torch.ceil(RADIUS_SIGMAS * diag.sqrt()).clamp_max(2.0 ** 30)

@@ -77,18 +77,22 @@ class _Layout:
     def n_pix(self) -> int:
         return self.n_keys * BLOCK
 
-    def to_image(self, rows: torch.Tensor) -> torch.Tensor:
-        """Lane-major ``[n_pix, C]`` to an image ``[H, W, C]``."""
-        C = rows.shape[-1]
-        img = rows.reshape(BLOCK, self.n_keys, C).transpose(0, 1).reshape(self.height, self.n_blk * BLOCK, C)
-        return img[:, : self.width]
+    def to_images(self, rows: torch.Tensor, splits: tuple[int, ...]) -> tuple[torch.Tensor, ...]:
+        """Lane-major ``[n_pix, sum(splits)]`` to contiguous images ``[H, W, c]``, one per split."""
+        img = rows.reshape(BLOCK, self.n_keys, rows.shape[-1]).transpose(0, 1)
+        img = img.reshape(self.height, self.n_blk * BLOCK, rows.shape[-1])[:, : self.width]
+        return tuple(part.contiguous() for part in torch.split(img, list(splits), dim=-1))
 
-    def from_image(self, img: torch.Tensor) -> torch.Tensor:
-        """An image ``[H, W, C]`` to lane-major ``[n_pix, C]`` (padding columns are zero)."""
-        C = img.shape[-1]
-        padded = img.new_zeros(self.height, self.n_blk * BLOCK, C)
-        padded[:, : self.width] = img
-        return padded.reshape(self.n_keys, BLOCK, C).transpose(0, 1).reshape(self.n_pix, C)
+    def from_images(self, images, splits: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        """Images ``[H, W, c]`` (None for zeros) to one lane-major ``[n_pix, sum(splits)]``; padding is zero."""
+        padded = like.new_zeros(self.n_keys, BLOCK, sum(splits))
+        as_image = padded.view(self.height, self.n_blk * BLOCK, sum(splits))[:, : self.width]
+        col = 0
+        for img, c in zip(images, splits, strict=True):
+            if img is not None:
+                as_image[..., col:col + c] = img
+            col += c
+        return padded.transpose(0, 1).reshape(self.n_pix, sum(splits))
 
     def pixel_moments(self, device) -> torch.Tensor:
         """``[n_pix, 6]`` float64 ``(1, px, py, px^2, px py, py^2)`` of each lane-major pixel centre."""
@@ -341,7 +345,7 @@ class _BlendGaussians(torch.autograd.Function):
     """``image [H, W, C] = sum over front-to-back pairs of alpha T features`` (see the module doc)."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opac, features, height, width, pair_budget):
+    def forward(ctx, means2d, conics, opac, features, height, width, pair_budget, splits):
         layout = _Layout(height, width)
         need_backward = any(ctx.needs_input_grad[:4])
         ell = _Ellipses.build(means2d, conics, opac)
@@ -361,15 +365,16 @@ class _BlendGaussians(torch.autograd.Function):
             chunks.append(pairs)
         ctx.chunks = chunks
         ctx.layout = layout
+        ctx.splits = splits
         ctx.save_for_backward(means2d, conics, opac, features)
-        return layout.to_image(out)
+        return layout.to_images(out, splits)
 
     @staticmethod
-    def backward(ctx, grad_image):
+    def backward(ctx, *grad_images):
         means2d, conics, opac, features = ctx.saved_tensors
         layout = ctx.layout
         device, dtype = features.device, features.dtype
-        grad_out = layout.from_image(grad_image)
+        grad_out = layout.from_images(grad_images, ctx.splits, features)
         g_means2d = torch.zeros_like(means2d)
         g_conics = torch.zeros_like(conics)
         g_opac = torch.zeros_like(opac)
@@ -416,12 +421,12 @@ class _BlendGaussians(torch.autograd.Function):
             g_means2d.index_copy_(0, index, torch.stack([a * s_dx + b * s_dy, b * s_dx + c * s_dy], 1).to(dtype))
             g_conics.index_copy_(0, index, torch.stack([0.5 * s_dxdx, s_dxdy, 0.5 * s_dydy], 1).to(dtype))
             g_opac.index_copy_(0, index, (-m0 / _take(opac, index).double()).to(dtype))
-        return g_means2d, g_conics, g_opac, g_features, None, None, None
+        return g_means2d, g_conics, g_opac, g_features, None, None, None, None
 
 
 def rasterize_sorted(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor,
                      features: torch.Tensor, height: int, width: int,
-                     pair_budget: int = DEFAULT_PAIR_BUDGET) -> torch.Tensor:
+                     pair_budget: int = DEFAULT_PAIR_BUDGET, splits: tuple[int, ...] | None = None):
     """Blend visible, depth-sorted Gaussians into an image ``[H, W, C]`` (no background).
 
     Args:
@@ -430,13 +435,23 @@ def rasterize_sorted(means2d: torch.Tensor, conics: torch.Tensor, opacities: tor
         opacities: ``[M]`` in ``[1/255, 1]``.
         features: ``[M, C]``; a column of ones renders the alpha ``1 - T``.
         pair_budget: candidate pairs per chunk, which bounds the working memory.
+        splits: optional channel counts summing to ``C``; the image comes back split into
+            one contiguous ``[H, W, c]`` tensor per entry (cheaper than slicing afterwards).
 
     Returns:
-        ``[H, W, C]``, ``sum_k alpha_k T_k features_k`` per pixel; differentiable in all four.
+        ``[H, W, C]`` (or the tuple of splits), ``sum_k alpha_k T_k features_k`` per pixel;
+        differentiable in all four inputs.
     """
+    C = features.shape[1]
+    split_list = (C,) if splits is None else tuple(int(c) for c in splits)
+    if sum(split_list) != C:
+        raise ValueError(f"splits {split_list} must sum to the {C} feature channels")
     if means2d.shape[0] == 0:
         # Sums over zero Gaussians keep the (empty) inputs in the graph, so backward still runs.
         link = features.sum(0) + (means2d.sum() + conics.sum() + opacities.sum())
-        return features.new_zeros(height, width, features.shape[1]) + link
-    return _BlendGaussians.apply(means2d.contiguous(), conics.contiguous(), opacities.contiguous(),
-                                 features.contiguous(), int(height), int(width), int(pair_budget))
+        out = features.new_zeros(height, width, C) + link
+        parts = tuple(torch.split(out, list(split_list), dim=-1))
+    else:
+        parts = _BlendGaussians.apply(means2d.contiguous(), conics.contiguous(), opacities.contiguous(),
+                                      features.contiguous(), int(height), int(width), int(pair_budget), split_list)
+    return parts[0] if splits is None else parts

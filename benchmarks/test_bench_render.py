@@ -1,0 +1,181 @@
+"""Benchmarks of the torch rasteriser: forward plus backward, 2 threads.
+
+Run with ``.venv/bin/pytest benchmarks/test_bench_render.py --benchmark-enable -q``; the
+figures and the machine are in ``docs/rasteriser.md``. Each case records its pair count in
+``extra_info``; ``test_bench_bev_40k_peak_memory`` measures the peak resident memory of one
+step in a fresh process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from bevkit.geometry import BEVGrid, invert_rigid, make_transform
+from bevkit.render import OrthoCamera, PinholeCamera, rasterize_gaussians, rasterize_gaussians_batched
+
+torch.set_num_threads(2)
+
+
+def bev_scene(n: int, *, sigma=(0.25, 1.0), channels=64, seed=0):
+    """``n`` Gaussians over the 100 m x 100 m BEV grid, heights in [-1.5, 2.5] m (camera at 3 m).
+
+    Scales are uniform in ``sigma`` metres per axis, rotations random, opacities
+    ``sigmoid(N(0, 1))`` (a generator's typical spread), features ``N(0, 1)``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    xy = (torch.rand(n, 2, generator=g) - 0.5) * 100.0
+    z = torch.rand(n, 1, generator=g) * 4.0 - 1.5
+    scales = sigma[0] + (sigma[1] - sigma[0]) * torch.rand(n, 3, generator=g)
+    quats = torch.randn(n, 4, generator=g)
+    opac = torch.sigmoid(torch.randn(n, generator=g))
+    feats = torch.randn(n, channels, generator=g)
+    return torch.cat([xy, z], 1), quats, scales, opac, feats
+
+
+def surround_rig(width=240, height=112):
+    """Six nuScenes-like cameras 60 degrees apart, 1.5 m up, as ``PinholeCamera`` objects (ego frame)."""
+    f = 190.0  # nuScenes' ~1266 px focal length at 240 px width
+    K = torch.tensor([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+    cams = []
+    for k in range(6):
+        yaw = math.radians(60.0 * k)
+        # OpenCV camera looking along ego (cos yaw, sin yaw, 0): x right, y down, z forward.
+        fwd = [math.cos(yaw), math.sin(yaw), 0.0]
+        right = [math.sin(yaw), -math.cos(yaw), 0.0]
+        R = [[right[i], 0.0 if i < 2 else -1.0, fwd[i]] for i in range(3)]
+        cam_to_ego = torch.tensor(make_transform(R, [0.0, 0.0, 1.5]), dtype=torch.float32)
+        cams.append(PinholeCamera(K, invert_rigid(cam_to_ego)))
+    return cams, K
+
+
+def view_scene(n_per_view: int, *, channels=3, seed=0, width=240, height=112):
+    """Per-view Gaussians ``[6, n, ...]`` unprojected from random pixels at 2-50 m, 0.5-2 px footprints."""
+    cams, K = surround_rig(width, height)
+    g = torch.Generator().manual_seed(seed)
+    V = len(cams)
+    uv = torch.rand(V, n_per_view, 2, generator=g) * torch.tensor([width, height])
+    depth = torch.exp(math.log(2.0) + (math.log(50.0) - math.log(2.0)) * torch.rand(V, n_per_view, generator=g))
+    rays = torch.cat([uv, torch.ones(V, n_per_view, 1)], -1) @ torch.linalg.inv(K).T
+    p_cam = rays * depth[..., None]
+    means = torch.stack([p_cam[v] @ invert_rigid(c.world_to_cam)[:3, :3].T + invert_rigid(c.world_to_cam)[:3, 3]
+                         for v, c in enumerate(cams)])
+    scales = depth[..., None] * (0.5 + 1.5 * torch.rand(V, n_per_view, 3, generator=g)) / K[0, 0]
+    quats = torch.randn(V, n_per_view, 4, generator=g)
+    opac = torch.sigmoid(torch.randn(V, n_per_view, generator=g))
+    feats = torch.rand(V, n_per_view, channels, generator=g)
+    return cams, means, quats, scales, opac, feats
+
+
+def _bev_step(scene):
+    means, quats, scales, opac, feats = (t.clone().requires_grad_() for t in scene)
+    cam = OrthoCamera.bev(BEVGrid(), height=3.0)
+
+    def step():
+        out = rasterize_gaussians(means, opac, feats, cam, 200, 200, quats=quats, scales=scales, backend="torch")
+        (out.features.square().mean() + out.depth.mean() + out.alpha.mean()).backward()
+
+    return step
+
+
+def _pair_count(scene) -> int:
+    """Blended pairs (alpha >= 1/255, before the early stop) of one BEV render, from the rasteriser itself."""
+    import bevkit.render.rasterize_torch as rt
+
+    counted = []
+    expand = rt._expand_chunk
+
+    def counting(*args, **kwargs):
+        pairs, log_t = expand(*args, **kwargs)
+        counted.append(int((pairs.alpha > 0).sum()))
+        return pairs, log_t
+
+    rt._expand_chunk = counting
+    try:
+        with torch.no_grad():
+            means, quats, scales, opac, feats = scene
+            rasterize_gaussians(means, opac, feats[:, :1], OrthoCamera.bev(), 200, 200, quats=quats, scales=scales,
+                                backend="torch")
+    finally:
+        rt._expand_chunk = expand
+    return sum(counted)
+
+
+def _run(benchmark, step, rounds=5):
+    benchmark.pedantic(step, rounds=rounds, iterations=1, warmup_rounds=1)
+
+
+def test_bench_bev_40k(benchmark):
+    scene = bev_scene(40_000)
+    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    _run(benchmark, _bev_step(scene))
+
+
+def test_bench_bev_160k(benchmark):
+    scene = bev_scene(160_000)
+    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    _run(benchmark, _bev_step(scene), rounds=3)
+
+
+def test_bench_six_views_32k_each(benchmark):
+    cams, means, quats, scales, opac, feats = view_scene(32_768)
+    inputs = [t.clone().requires_grad_() for t in (means, quats, scales, opac, feats)]
+
+    def step():
+        m, q, s, o, f = inputs
+        out = rasterize_gaussians_batched(m, o, f, cams, 240, 112, quats=q, scales=s, backend="torch")
+        (out.features.square().mean() + out.depth.mean() + out.alpha.mean()).backward()
+
+    with torch.no_grad():
+        out = rasterize_gaussians_batched(means, opac, feats, cams, 240, 112, quats=quats, scales=scales,
+                                          backend="torch")
+    benchmark.extra_info["mean_alpha"] = float(out.alpha.mean())
+    _run(benchmark, step, rounds=3)
+
+
+@pytest.mark.parametrize("n", [10_000, 20_000, 40_000, 80_000])
+def test_bench_scaling_with_n(benchmark, n):
+    scene = bev_scene(n)
+    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    _run(benchmark, _bev_step(scene), rounds=3)
+
+
+@pytest.mark.parametrize("sigma", [(0.125, 0.5), (0.5, 2.0), (1.0, 4.0)])
+def test_bench_scaling_with_footprint(benchmark, sigma):
+    scene = bev_scene(40_000, sigma=sigma)
+    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    _run(benchmark, _bev_step(scene), rounds=3)
+
+
+_PEAK_SCRIPT = """
+import json, resource, sys, torch
+sys.path.insert(0, {here!r})
+torch.set_num_threads(2)
+from test_bench_render import bev_scene, _bev_step
+step = _bev_step(bev_scene(40_000))
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+step()
+after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({{"before_mib": before / 1024, "after_mib": after / 1024}}))
+"""
+
+
+def test_bench_bev_40k_peak_memory(benchmark):
+    """Peak RSS growth of one forward + backward (40k Gaussians, C = 64) in a fresh process."""
+    code = _PEAK_SCRIPT.format(here=os.path.dirname(os.path.abspath(__file__)))
+    result = {}
+
+    def measure():
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        result.update(json.loads(out.stdout.strip().splitlines()[-1]))
+
+    benchmark.pedantic(measure, rounds=1, iterations=1)
+    benchmark.extra_info.update(result)
+    benchmark.extra_info["step_peak_mib"] = result["after_mib"] - result["before_mib"]
+    assert result["after_mib"] - result["before_mib"] < 1024, "one step must stay under 1 GB"
