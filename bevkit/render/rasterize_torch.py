@@ -121,8 +121,9 @@ class _ChunkPairs:
     counts: torch.Tensor  # [n_pix] int64, pairs per lane-major pixel
     gauss: torch.Tensor  # [P] int32, local Gaussian index
     alpha: torch.Tensor  # [P]
-    trans: torch.Tensor  # [P], transmittance in front of the pair
-    weight: torch.Tensor  # [P], alpha * trans
+    weight: torch.Tensor  # [P], alpha times the transmittance in front of the pair
+    v_behind: torch.Tensor | None = None  # [P], alpha / (1 - alpha), 0 where clamped
+    v_self: torch.Tensor | None = None  # [P], weight, 0 where clamped
     gauss_crow: torch.Tensor | None = None  # [Mc + 1] int32
     gauss_col: torch.Tensor | None = None  # [P] int32, Gaussian-major order
     gauss_slot: torch.Tensor | None = None  # [P] int64, each pair's Gaussian-major position
@@ -203,8 +204,9 @@ def _empty_pairs(start, stop, order, layout, dtype, device, need_backward) -> _C
     pairs = _ChunkPairs(start=start, stop=stop, order=order,
                         crow=torch.zeros(layout.n_pix + 1, dtype=torch.int32, device=device),
                         counts=torch.zeros(layout.n_pix, dtype=torch.int64, device=device), gauss=none_i,
-                        alpha=none_f, trans=none_f, weight=none_f)
+                        alpha=none_f, weight=none_f)
     if need_backward:
+        pairs.v_behind, pairs.v_self = none_f, none_f
         pairs.gauss_crow = torch.zeros(stop - start + 1, dtype=torch.int32, device=device)
         pairs.gauss_col = none_i
         pairs.gauss_slot = torch.zeros(0, dtype=torch.int64, device=device)
@@ -302,15 +304,20 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
     if carry_log_t is not None:
         row_base = row_base - carry_log_t
     pair_base = torch.repeat_interleave(row_base, counts, output_size=P)
-    incl = cum[1:] - pair_base
-    alpha.masked_fill_(incl <= LOG_T_MIN, 0.0)
-    trans = (cum[:-1] - pair_base).to(dtype).exp_()
+    # Within-pixel log T is small, so float32 holds it once the large prefix is subtracted.
+    excl = (cum[:-1] - pair_base).to(dtype)
+    alpha.masked_fill_(excl + log_t <= LOG_T_MIN, 0.0)
+    weight = alpha * excl.exp_()
     gauss_table = _take(seg_g, q_seg).to(torch.int32).expand(BLOCK, Q).reshape(-1)
     pairs = _ChunkPairs(start=start, stop=stop, order=depth_rank, crow=crow.to(torch.int32),
-                        counts=counts, gauss=_take(gauss_table, flat), alpha=alpha, trans=trans,
-                        weight=alpha * trans)
+                        counts=counts, gauss=_take(gauss_table, flat), alpha=alpha, weight=weight)
 
     if need_backward:
+        # dL/dsigma = alpha behind / (1 - alpha) - alpha T s (see backward); both factors are
+        # zero where gsplat's 0.999 clamp holds alpha constant, and for dropped pairs.
+        clamped = alpha >= ALPHA_MAX
+        pairs.v_behind = (alpha / (1.0 - alpha)).masked_fill_(clamped, 0.0)
+        pairs.v_self = weight.masked_fill(clamped, 0.0)
         # A pair's Gaussian-major slot: its block pair's start in generation order plus its
         # lane's offset inside the span; the Gaussian-major columns are the pixels.
         count_gen = hi_gen - lo_gen + 1
@@ -398,11 +405,9 @@ class _BlendGaussians(torch.autograd.Function):
             # behind_k: sum of w (G . f) over the pairs after k in its pixel, all chunks.
             behind = torch.repeat_interleave(row_end + later, pairs.counts, output_size=P) - cum[1:]
             later += row_end - _take(cum, crow[:-1])
-            alpha = pairs.alpha
-            g_alpha = pairs.trans * s - behind.to(dtype) / (1.0 - alpha)
-            # v = dL/dsigma; gsplat passes no gradient through the 0.999 clamp, and dropped
-            # pairs have alpha 0.
-            v_sigma = (-alpha * g_alpha).masked_fill_(alpha >= ALPHA_MAX, 0.0)
+            # dL/dalpha_k = T_k s_k - behind_k / (1 - alpha_k) and dalpha/dsigma = -alpha, so
+            # v = dL/dsigma = alpha behind / (1 - alpha) - alpha T s.
+            v_sigma = pairs.v_behind * behind.to(dtype) - pairs.v_self * s
 
             slot = pairs.gauss_slot
             gw = torch.empty(P, dtype=dtype, device=device).index_copy_(0, slot, pairs.weight)
