@@ -279,8 +279,8 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
     crow = torch.zeros(layout.n_pix + 1, dtype=torch.int64, device=device)
     torch.cumsum(counts, 0, out=crow[1:])
 
-    # Lane-major [BLOCK, Q] tables; a nonzero over the span mask then emits every pair grouped
-    # by pixel and front to back, and each per-pair value is one gather from a table.
+    # A nonzero over the lane-major [BLOCK, Q] span mask emits every pair grouped by pixel and
+    # front to back; each per-pair value is then one gather from a [BLOCK, Q] table.
     lanes = torch.arange(BLOCK, device=device)[:, None]
     flat = torch.nonzero(((lanes >= lo[None, :]) & (lanes <= hi[None, :])).view(-1)).squeeze(1)
     # Exponent E = log o - sigma per lane, a quadratic in the lane's offset t from the block
@@ -322,10 +322,11 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
         # lane's offset inside the span; the Gaussian-major columns are the pixels.
         count_gen = hi_gen - lo_gen + 1
         start_gen = torch.cumsum(count_gen, 0) - count_gen
-        slot_table = (_take(start_gen, perm) - lo)[None, :] + lanes
         lanes32 = lanes.to(torch.int32)
+        # int32 tables halve the memory traffic; index_copy_ wants int64 only for the result.
+        slot_table = (_take(start_gen, perm) - lo).to(torch.int32)[None, :] + lanes32
         pixel_table = lanes32 * n_keys + key.to(torch.int32)[None, :]
-        slot = _take(slot_table.view(-1), flat)
+        slot = _take(slot_table.view(-1), flat).long()
         gcrow = torch.zeros(Mc + 1, dtype=torch.int64, device=device)
         gcrow.index_add_(0, q_g_gen + 1, count_gen)
         gcol = torch.empty(P, dtype=torch.int32, device=device)
