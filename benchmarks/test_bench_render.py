@@ -61,11 +61,17 @@ def view_scene(n_per_view: int, *, channels=3, seed=0, width=240, height=112):
     g = torch.Generator().manual_seed(seed)
     V = len(cams)
     uv = torch.rand(V, n_per_view, 2, generator=g) * torch.tensor([width, height])
-    depth = torch.exp(math.log(2.0) + (math.log(50.0) - math.log(2.0)) * torch.rand(V, n_per_view, generator=g))
+    depth = torch.exp(
+        math.log(2.0) + (math.log(50.0) - math.log(2.0)) * torch.rand(V, n_per_view, generator=g)
+    )
     rays = torch.cat([uv, torch.ones(V, n_per_view, 1)], -1) @ torch.linalg.inv(K).T
     p_cam = rays * depth[..., None]
-    means = torch.stack([p_cam[v] @ invert_rigid(c.world_to_cam)[:3, :3].T + invert_rigid(c.world_to_cam)[:3, 3]
-                         for v, c in enumerate(cams)])
+    means = torch.stack(
+        [
+            p_cam[v] @ invert_rigid(c.world_to_cam)[:3, :3].T + invert_rigid(c.world_to_cam)[:3, 3]
+            for v, c in enumerate(cams)
+        ]
+    )
     scales = depth[..., None] * (0.5 + 1.5 * torch.rand(V, n_per_view, 3, generator=g)) / K[0, 0]
     quats = torch.randn(V, n_per_view, 4, generator=g)
     opac = torch.sigmoid(torch.randn(V, n_per_view, generator=g))
@@ -78,7 +84,9 @@ def _bev_step(scene):
     cam = OrthoCamera.bev(BEVGrid(), height=3.0)
 
     def step():
-        out = rasterize_gaussians(means, opac, feats, cam, 200, 200, quats=quats, scales=scales, backend="torch")
+        out = rasterize_gaussians(
+            means, opac, feats, cam, 200, 200, quats=quats, scales=scales, backend="torch"
+        )
         (out.features.square().mean() + out.depth.mean() + out.alpha.mean()).backward()
 
     return step
@@ -100,8 +108,17 @@ def _pair_count(scene) -> int:
     try:
         with torch.no_grad():
             means, quats, scales, opac, feats = scene
-            rasterize_gaussians(means, opac, feats[:, :1], OrthoCamera.bev(), 200, 200, quats=quats, scales=scales,
-                                backend="torch")
+            rasterize_gaussians(
+                means,
+                opac,
+                feats[:, :1],
+                OrthoCamera.bev(),
+                200,
+                200,
+                quats=quats,
+                scales=scales,
+                backend="torch",
+            )
     finally:
         rt._expand_chunk = expand
     return sum(counted)
@@ -133,8 +150,9 @@ def test_bench_six_views_32k_each(benchmark):
         (out.features.square().mean() + out.depth.mean() + out.alpha.mean()).backward()
 
     with torch.no_grad():
-        out = rasterize_gaussians_batched(means, opac, feats, cams, 240, 112, quats=quats, scales=scales,
-                                          backend="torch")
+        out = rasterize_gaussians_batched(
+            means, opac, feats, cams, 240, 112, quats=quats, scales=scales, backend="torch"
+        )
     benchmark.extra_info["mean_alpha"] = float(out.alpha.mean())
     _run(benchmark, step, rounds=3)
 
@@ -179,3 +197,18 @@ def test_bench_bev_40k_peak_memory(benchmark):
     benchmark.extra_info.update(result)
     benchmark.extra_info["step_peak_mib"] = result["after_mib"] - result["before_mib"]
     assert result["after_mib"] - result["before_mib"] < 1024, "one step must stay under 1 GB"
+
+
+def test_bench_machine_matmul(benchmark):
+    """Reference: a dense float32 matmul, 2048^3 (17.2 GFLOP), for the machine's compute speed."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    benchmark.extra_info["gflop"] = 2 * 2048**3 / 1e9
+    benchmark.pedantic(lambda: a @ b, rounds=5, iterations=1, warmup_rounds=1)
+
+
+def test_bench_machine_copy(benchmark):
+    """Reference: copying 256 MB (float32), for the machine's memory speed (512 MB moved)."""
+    x = torch.randn(64_000_000)
+    y = torch.empty_like(x)
+    benchmark.extra_info["gb_moved"] = 2 * x.numel() * 4 / 1e9
+    benchmark.pedantic(lambda: y.copy_(x), rounds=5, iterations=1, warmup_rounds=1)

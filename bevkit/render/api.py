@@ -55,13 +55,17 @@ def select_backend(backend: str, device: torch.device, dtype: torch.dtype) -> st
     if backend == "auto":
         return "gsplat" if usable and gsplat_available() else "torch"
     if device.type != "cuda":
-        raise ValueError(f"backend='gsplat' needs CUDA tensors (gsplat has no CPU rasteriser), got device "
-                         f"{device}; use backend='torch' or 'auto' on CPU")
+        raise ValueError(
+            f"backend='gsplat' needs CUDA tensors (gsplat has no CPU rasteriser), got device "
+            f"{device}; use backend='torch' or 'auto' on CPU"
+        )
     if dtype != torch.float32:
         raise ValueError(f"backend='gsplat' needs float32 tensors, got {dtype}; use backend='torch'")
     if not gsplat_available():
-        raise ValueError("backend='gsplat' needs the gsplat package: pip install 'bevkit[gsplat]' "
-                         "(gsplat==1.5.3), or use backend='torch'")
+        raise ValueError(
+            "backend='gsplat' needs the gsplat package: pip install 'bevkit[gsplat]' "
+            "(gsplat==1.5.3), or use backend='torch'"
+        )
     return "gsplat"
 
 
@@ -77,17 +81,26 @@ def _check_finite(name: str, t: torch.Tensor | None) -> None:
         raise ValueError(f"{name} has {bad} NaN or inf entries; clean the Gaussians before rendering")
 
 
-def _check_inputs(means, opacities, features, covariances, quats, scales, background, width, height, per_view):
+def _check_inputs(
+    means, opacities, features, covariances, quats, scales, background, width, height, per_view
+):
     lead = means.shape[:1] if per_view else ()
     if means.dim() != len(lead) + 2 or means.shape[-1] != 3:
         raise ValueError(f"means must be {'[V, N, 3]' if per_view else '[N, 3]'}, got {tuple(means.shape)}")
     N = means.shape[-2]
     if (covariances is None) == (quats is None and scales is None):
-        raise ValueError("pass either covariances [N, 3, 3] or quats [N, 4] plus scales [N, 3], not both or neither")
+        raise ValueError(
+            "pass either covariances [N, 3, 3] or quats [N, 4] plus scales [N, 3], not both or neither"
+        )
     if covariances is None and (quats is None or scales is None):
         raise ValueError("quats and scales go together: pass both [N, 4] and [N, 3]")
-    expected = {"opacities": (opacities, (N,)), "features": (features, (N, None)),
-                "covariances": (covariances, (N, 3, 3)), "quats": (quats, (N, 4)), "scales": (scales, (N, 3))}
+    expected = {
+        "opacities": (opacities, (N,)),
+        "features": (features, (N, None)),
+        "covariances": (covariances, (N, 3, 3)),
+        "quats": (quats, (N, 4)),
+        "scales": (scales, (N, 3)),
+    }
     for name, (t, shape) in expected.items():
         if t is None:
             continue
@@ -96,55 +109,94 @@ def _check_inputs(means, opacities, features, covariances, quats, scales, backgr
         full = tuple(lead) + shape
         if t.dim() != len(full) or any(s is not None and s != d for s, d in zip(full, t.shape, strict=True)):
             want = "[" + ", ".join("C" if s is None else str(s) for s in full) + "]"
-            raise ValueError(f"{name} must be {want} to match means {tuple(means.shape)}, got {tuple(t.shape)}")
+            raise ValueError(
+                f"{name} must be {want} to match means {tuple(means.shape)}, got {tuple(t.shape)}"
+            )
         if t.device != means.device:
-            raise ValueError(f"{name} is on {t.device} but means is on {means.device}; move them to one device")
-    for name, t in (("means", means), ("opacities", opacities), ("features", features),
-                    ("covariances", covariances), ("quats", quats), ("scales", scales), ("background", background)):
+            raise ValueError(
+                f"{name} is on {t.device} but means is on {means.device}; move them to one device"
+            )
+    for name, t in (
+        ("means", means),
+        ("opacities", opacities),
+        ("features", features),
+        ("covariances", covariances),
+        ("quats", quats),
+        ("scales", scales),
+        ("background", background),
+    ):
         _check_finite(name, t)
     if opacities.numel():
         lo, hi = torch.aminmax(opacities.detach())
         if lo < 0 or hi > 1:
-            raise ValueError(f"opacities must lie in [0, 1] (apply a sigmoid first), got range "
-                             f"[{float(lo):.4g}, {float(hi):.4g}]")
+            raise ValueError(
+                f"opacities must lie in [0, 1] (apply a sigmoid first), got range "
+                f"[{float(lo):.4g}, {float(hi):.4g}]"
+            )
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"width and height must be positive, got {width} x {height}")
 
 
-def _render_one_torch(means, opacities, features, camera, width, height, covariances, background,
-                      near, far, eps2d, pair_budget) -> RenderOutput:
+def _render_one_torch(
+    means, opacities, features, camera, width, height, covariances, background, near, far, eps2d, pair_budget
+) -> RenderOutput:
     C = features.shape[-1]
-    proj = project_gaussians(means, covariances, camera, width, height, opacities=opacities,
-                             eps2d=eps2d, near=near, far=far)
+    proj = project_gaussians(
+        means, covariances, camera, width, height, opacities=opacities, eps2d=eps2d, near=near, far=far
+    )
     with torch.no_grad():
         sigma_max = torch.amax(proj.cov2d.diagonal(dim1=-2, dim2=-1), dim=-1).clamp_min(0).sqrt()
         absurd = int((proj.visible & (sigma_max > _ABSURD_FOOTPRINT * max(width, height))).sum())
     if absurd:
-        warnings.warn(f"{absurd} Gaussians have a 2D standard deviation over {_ABSURD_FOOTPRINT:g}x the "
-                      f"{width}x{height} image; check the scales' units. Each costs up to H*W pairs.",
-                      stacklevel=3)
+        warnings.warn(
+            f"{absurd} Gaussians have a 2D standard deviation over {_ABSURD_FOOTPRINT:g}x the "
+            f"{width}x{height} image; check the scales' units. Each costs up to H*W pairs.",
+            stacklevel=3,
+        )
     # Visible Gaussians front to back; index_select is the fast gather on CPU.
     visible = torch.nonzero(proj.visible).squeeze(1)
     depth_all = proj.depths.detach()
-    idx = torch.index_select(visible, 0, torch.sort(torch.index_select(depth_all, 0, visible), stable=True)[1])
+    idx = torch.index_select(
+        visible, 0, torch.sort(torch.index_select(depth_all, 0, visible), stable=True)[1]
+    )
     depth = torch.index_select(proj.depths, 0, idx)
-    stacked = torch.cat([torch.index_select(features, 0, idx), depth[:, None], torch.ones_like(depth)[:, None]],
-                        dim=1)
+    stacked = torch.cat(
+        [torch.index_select(features, 0, idx), depth[:, None], torch.ones_like(depth)[:, None]], dim=1
+    )
     feats, depth_img, alpha_img = rasterize_sorted(
-        torch.index_select(proj.means2d, 0, idx), torch.index_select(proj.conics, 0, idx),
-        torch.index_select(opacities, 0, idx), stacked, height, width, pair_budget=pair_budget, splits=(C, 1, 1))
+        torch.index_select(proj.means2d, 0, idx),
+        torch.index_select(proj.conics, 0, idx),
+        torch.index_select(opacities, 0, idx),
+        stacked,
+        height,
+        width,
+        pair_budget=pair_budget,
+        splits=(C, 1, 1),
+    )
     alpha = alpha_img[..., 0]
     if background is not None:
         feats = feats + (1.0 - alpha)[..., None] * background
     return RenderOutput(features=feats, depth=depth_img[..., 0], alpha=alpha)
 
 
-def rasterize_gaussians(means: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
-                        camera: PinholeCamera | OrthoCamera, width: int, height: int, *,
-                        covariances: torch.Tensor | None = None, quats: torch.Tensor | None = None,
-                        scales: torch.Tensor | None = None, background: torch.Tensor | None = None,
-                        backend: str = "auto", near: float = 0.01, far: float = 1e10, eps2d: float = EPS2D,
-                        pair_budget: int = DEFAULT_PAIR_BUDGET) -> RenderOutput:
+def rasterize_gaussians(
+    means: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    camera: PinholeCamera | OrthoCamera,
+    width: int,
+    height: int,
+    *,
+    covariances: torch.Tensor | None = None,
+    quats: torch.Tensor | None = None,
+    scales: torch.Tensor | None = None,
+    background: torch.Tensor | None = None,
+    backend: str = "auto",
+    near: float = 0.01,
+    far: float = 1e10,
+    eps2d: float = EPS2D,
+    pair_budget: int = DEFAULT_PAIR_BUDGET,
+) -> RenderOutput:
     """Render Gaussians through one camera.
 
     Args:
@@ -165,18 +217,43 @@ def rasterize_gaussians(means: torch.Tensor, opacities: torch.Tensor, features: 
         differentiable in means, covariances (or quats and scales), opacities and features.
     """
     out = rasterize_gaussians_batched(
-        means, opacities, features, [camera], width, height, covariances=covariances, quats=quats,
-        scales=scales, background=None if background is None else background[None], backend=backend,
-        near=near, far=far, eps2d=eps2d, pair_budget=pair_budget)
+        means,
+        opacities,
+        features,
+        [camera],
+        width,
+        height,
+        covariances=covariances,
+        quats=quats,
+        scales=scales,
+        background=None if background is None else background[None],
+        backend=backend,
+        near=near,
+        far=far,
+        eps2d=eps2d,
+        pair_budget=pair_budget,
+    )
     return RenderOutput(features=out.features[0], depth=out.depth[0], alpha=out.alpha[0])
 
 
-def rasterize_gaussians_batched(means: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
-                                cameras: Sequence[PinholeCamera | OrthoCamera], width: int, height: int, *,
-                                covariances: torch.Tensor | None = None, quats: torch.Tensor | None = None,
-                                scales: torch.Tensor | None = None, background: torch.Tensor | None = None,
-                                backend: str = "auto", near: float = 0.01, far: float = 1e10,
-                                eps2d: float = EPS2D, pair_budget: int = DEFAULT_PAIR_BUDGET) -> RenderOutput:
+def rasterize_gaussians_batched(
+    means: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    cameras: Sequence[PinholeCamera | OrthoCamera],
+    width: int,
+    height: int,
+    *,
+    covariances: torch.Tensor | None = None,
+    quats: torch.Tensor | None = None,
+    scales: torch.Tensor | None = None,
+    background: torch.Tensor | None = None,
+    backend: str = "auto",
+    near: float = 0.01,
+    far: float = 1e10,
+    eps2d: float = EPS2D,
+    pair_budget: int = DEFAULT_PAIR_BUDGET,
+) -> RenderOutput:
     """Render Gaussians through ``V`` cameras of one image size.
 
     The Gaussians are shared by all views (``means [N, 3]`` and the rest without a view
@@ -190,12 +267,20 @@ def rasterize_gaussians_batched(means: torch.Tensor, opacities: torch.Tensor, fe
         raise ValueError("cameras is empty; pass at least one PinholeCamera or OrthoCamera")
     for i, cam in enumerate(cameras):
         if not isinstance(cam, PinholeCamera | OrthoCamera):
-            raise TypeError(f"cameras[{i}] must be a PinholeCamera or an OrthoCamera, got {type(cam).__name__}")
+            raise TypeError(
+                f"cameras[{i}] must be a PinholeCamera or an OrthoCamera, got {type(cam).__name__}"
+            )
     if not isinstance(means, torch.Tensor):
         raise TypeError(f"means must be a torch.Tensor, got {type(means).__name__}")
     V = len(cameras)
-    base_dims = {"means": (means, 2), "opacities": (opacities, 1), "features": (features, 2),
-                 "covariances": (covariances, 3), "quats": (quats, 2), "scales": (scales, 2)}
+    base_dims = {
+        "means": (means, 2),
+        "opacities": (opacities, 1),
+        "features": (features, 2),
+        "covariances": (covariances, 3),
+        "quats": (quats, 2),
+        "scales": (scales, 2),
+    }
     per_view = any(isinstance(t, torch.Tensor) and t.dim() == d + 1 for t, d in base_dims.values())
     for name, (t, d) in base_dims.items():
         if per_view and isinstance(t, torch.Tensor) and t.dim() == d + 1 and t.shape[0] != V:
@@ -223,9 +308,21 @@ def rasterize_gaussians_batched(means: torch.Tensor, opacities: torch.Tensor, fe
     if chosen == "gsplat":
         from .gsplat_backend import rasterize_gsplat
 
-        feats, depth, alpha = rasterize_gsplat(means, opacities, features, cameras, width, height,
-                                               covariances=covariances, quats=quats, scales=scales,
-                                               background=background, near=near, far=far, eps2d=eps2d)
+        feats, depth, alpha = rasterize_gsplat(
+            means,
+            opacities,
+            features,
+            cameras,
+            width,
+            height,
+            covariances=covariances,
+            quats=quats,
+            scales=scales,
+            background=background,
+            near=near,
+            far=far,
+            eps2d=eps2d,
+        )
         return RenderOutput(features=feats, depth=depth, alpha=alpha)
 
     if covariances is None:
@@ -233,10 +330,24 @@ def rasterize_gaussians_batched(means: torch.Tensor, opacities: torch.Tensor, fe
     renders = []
     for v, cam in enumerate(cameras):
         pick = (lambda t, v=v: t[v]) if per_view else (lambda t: t)
-        renders.append(_render_one_torch(
-            pick(means), pick(opacities), pick(features), cam.to(device=means.device, dtype=means.dtype),
-            width, height, pick(covariances), None if background is None else background[v],
-            near, far, eps2d, pair_budget))
-    return RenderOutput(features=torch.stack([r.features for r in renders]),
-                        depth=torch.stack([r.depth for r in renders]),
-                        alpha=torch.stack([r.alpha for r in renders]))
+        renders.append(
+            _render_one_torch(
+                pick(means),
+                pick(opacities),
+                pick(features),
+                cam.to(device=means.device, dtype=means.dtype),
+                width,
+                height,
+                pick(covariances),
+                None if background is None else background[v],
+                near,
+                far,
+                eps2d,
+                pair_budget,
+            )
+        )
+    return RenderOutput(
+        features=torch.stack([r.features for r in renders]),
+        depth=torch.stack([r.depth for r in renders]),
+        alpha=torch.stack([r.alpha for r in renders]),
+    )

@@ -22,8 +22,10 @@ def _check_rigid(world_to_cam: torch.Tensor, owner: str) -> torch.Tensor:
     if not isinstance(world_to_cam, torch.Tensor):
         world_to_cam = torch.as_tensor(world_to_cam, dtype=torch.float32)
     if world_to_cam.shape != (4, 4):
-        raise ValueError(f"{owner}.world_to_cam must be [4, 4], got {tuple(world_to_cam.shape)}; "
-                         "pass one camera per object and use a list for several views")
+        raise ValueError(
+            f"{owner}.world_to_cam must be [4, 4], got {tuple(world_to_cam.shape)}; "
+            "pass one camera per object and use a list for several views"
+        )
     if not torch.isfinite(world_to_cam).all():
         raise ValueError(f"{owner}.world_to_cam has NaN or inf entries")
     return world_to_cam
@@ -47,8 +49,10 @@ class PinholeCamera:
         if K.shape != (3, 3):
             raise ValueError(f"PinholeCamera.K must be [3, 3], got {tuple(K.shape)}")
         if not torch.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError("PinholeCamera.K must be finite with positive focal lengths fx = K[0, 0], "
-                             f"fy = K[1, 1]; got fx={float(K[0, 0])}, fy={float(K[1, 1])}")
+            raise ValueError(
+                "PinholeCamera.K must be finite with positive focal lengths fx = K[0, 0], "
+                f"fy = K[1, 1]; got fx={float(K[0, 0])}, fy={float(K[1, 1])}"
+            )
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "world_to_cam", _check_rigid(self.world_to_cam, "PinholeCamera"))
 
@@ -58,8 +62,9 @@ class PinholeCamera:
         return self.K
 
     def to(self, device=None, dtype=None) -> PinholeCamera:
-        return PinholeCamera(self.K.to(device=device, dtype=dtype),
-                             self.world_to_cam.to(device=device, dtype=dtype))
+        return PinholeCamera(
+            self.K.to(device=device, dtype=dtype), self.world_to_cam.to(device=device, dtype=dtype)
+        )
 
 
 @dataclass(frozen=True)
@@ -89,21 +94,29 @@ class OrthoCamera:
                 raise ValueError(f"OrthoCamera.{name} must be finite, got {value}")
             object.__setattr__(self, name, value)
         if self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"OrthoCamera.fx and fy must be positive pixels per metre, got {self.fx}, {self.fy}")
+            raise ValueError(
+                f"OrthoCamera.fx and fy must be positive pixels per metre, got {self.fx}, {self.fy}"
+            )
         object.__setattr__(self, "world_to_cam", _check_rigid(self.world_to_cam, "OrthoCamera"))
 
     @property
     def intrinsics(self) -> torch.Tensor:
         """``[3, 3]`` matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, gsplat's ortho ``Ks``."""
-        return torch.tensor([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]],
-                            dtype=self.world_to_cam.dtype, device=self.world_to_cam.device)
+        return torch.tensor(
+            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]],
+            dtype=self.world_to_cam.dtype,
+            device=self.world_to_cam.device,
+        )
 
     def to(self, device=None, dtype=None) -> OrthoCamera:
-        return OrthoCamera(self.fx, self.fy, self.cx, self.cy, self.world_to_cam.to(device=device, dtype=dtype))
+        return OrthoCamera(
+            self.fx, self.fy, self.cx, self.cy, self.world_to_cam.to(device=device, dtype=dtype)
+        )
 
     @classmethod
-    def bev(cls, grid: BEVGrid | None = None, height: float = 3.0, dtype=torch.float32,
-            device=None) -> OrthoCamera:
+    def bev(
+        cls, grid: BEVGrid | None = None, height: float = 3.0, dtype=torch.float32, device=None
+    ) -> OrthoCamera:
         """The top-down camera whose image is exactly a BEV tensor ``[rows, cols]`` of ``grid``.
 
         It sits at ego ``(0, 0, height)`` looking down (``bev_camera_ego_to_cam``), with
@@ -116,8 +129,13 @@ class OrthoCamera:
         grid = BEVGrid() if grid is None else grid
         res = grid.resolution
         world_to_cam = torch.as_tensor(bev_camera_ego_to_cam(height), dtype=dtype, device=device)
-        return cls(fx=1.0 / res, fy=1.0 / res, cx=grid.y_bounds[1] / res, cy=grid.x_bounds[1] / res,
-                   world_to_cam=world_to_cam)
+        return cls(
+            fx=1.0 / res,
+            fy=1.0 / res,
+            cx=grid.y_bounds[1] / res,
+            cy=grid.x_bounds[1] / res,
+            world_to_cam=world_to_cam,
+        )
 
 
 Camera = PinholeCamera | OrthoCamera

@@ -14,10 +14,22 @@ from .cameras import OrthoCamera, PinholeCamera
 __all__ = ["rasterize_gsplat"]
 
 
-def rasterize_gsplat(means: torch.Tensor, opacities: torch.Tensor, features: torch.Tensor,
-                     cameras: list[PinholeCamera | OrthoCamera], width: int, height: int, *,
-                     covariances: torch.Tensor | None, quats: torch.Tensor | None, scales: torch.Tensor | None,
-                     background: torch.Tensor | None, near: float, far: float, eps2d: float):
+def rasterize_gsplat(
+    means: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    cameras: list[PinholeCamera | OrthoCamera],
+    width: int,
+    height: int,
+    *,
+    covariances: torch.Tensor | None,
+    quats: torch.Tensor | None,
+    scales: torch.Tensor | None,
+    background: torch.Tensor | None,
+    near: float,
+    far: float,
+    eps2d: float,
+):
     """Render through gsplat; Gaussians shared by all views or given per view.
 
     Every per-Gaussian tensor is either shared by all views or per view, all alike
@@ -39,7 +51,6 @@ def rasterize_gsplat(means: torch.Tensor, opacities: torch.Tensor, features: tor
     models = {cam.model for cam in cameras}
     if len(models) != 1:
         raise ValueError(f"the gsplat backend renders one camera model per call, got {sorted(models)}")
-    V = len(cameras)
     device = means.device
     viewmats = torch.stack([cam.world_to_cam.to(device=device, dtype=torch.float32) for cam in cameras])
     Ks = torch.stack([cam.intrinsics.to(device=device, dtype=torch.float32) for cam in cameras])
@@ -52,9 +63,22 @@ def rasterize_gsplat(means: torch.Tensor, opacities: torch.Tensor, features: tor
     if background is not None:
         bg = background[:, None] if per_view else background
     colors, alphas, _ = rasterization(
-        means, quats, scales, opacities, features, viewmats, Ks, width, height,
-        near_plane=near, far_plane=far, eps2d=eps2d, backgrounds=bg, render_mode="RGB+D",
-        camera_model=next(iter(models)), covars=covariances,
+        means,
+        quats,
+        scales,
+        opacities,
+        features,
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane=near,
+        far_plane=far,
+        eps2d=eps2d,
+        backgrounds=bg,
+        render_mode="RGB+D",
+        camera_model=next(iter(models)),
+        covars=covariances,
     )
     if per_view:
         colors, alphas = colors[:, 0], alphas[:, 0]

@@ -17,7 +17,14 @@ import torch.nn.functional as F
 
 from .cameras import OrthoCamera, PinholeCamera
 
-__all__ = ["Projection", "quat_scale_to_covariance", "project_gaussians", "EPS2D", "ALPHA_MIN", "RADIUS_SIGMAS"]
+__all__ = [
+    "Projection",
+    "quat_scale_to_covariance",
+    "project_gaussians",
+    "EPS2D",
+    "ALPHA_MIN",
+    "RADIUS_SIGMAS",
+]
 
 EPS2D = 0.3
 ALPHA_MIN = 1.0 / 255.0
@@ -55,9 +62,15 @@ def quat_scale_to_covariance(quats: torch.Tensor, scales: torch.Tensor) -> torch
     w, x, y, z = q.unbind(-1)
     R = torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     ).reshape(q.shape[:-1] + (3, 3))
@@ -65,9 +78,18 @@ def quat_scale_to_covariance(quats: torch.Tensor, scales: torch.Tensor) -> torch
     return M @ M.transpose(-1, -2)
 
 
-def project_gaussians(means: torch.Tensor, covariances: torch.Tensor, camera: PinholeCamera | OrthoCamera,
-                      width: int, height: int, *, opacities: torch.Tensor | None = None,
-                      eps2d: float = EPS2D, near: float = 0.01, far: float = 1e10) -> Projection:
+def project_gaussians(
+    means: torch.Tensor,
+    covariances: torch.Tensor,
+    camera: PinholeCamera | OrthoCamera,
+    width: int,
+    height: int,
+    *,
+    opacities: torch.Tensor | None = None,
+    eps2d: float = EPS2D,
+    near: float = 0.01,
+    far: float = 1e10,
+) -> Projection:
     """Project Gaussians ``means [N, 3]``, ``covariances [N, 3, 3]`` (world frame) into ``camera``.
 
     Differentiable in ``means`` and ``covariances``. Culled Gaussians keep finite values
@@ -103,8 +125,8 @@ def project_gaussians(means: torch.Tensor, covariances: torch.Tensor, camera: Pi
         tx = z_safe * torch.clamp(x / z_safe, min=-lim_x_neg, max=lim_x_pos)
         ty = z_safe * torch.clamp(y / z_safe, min=-lim_y_neg, max=lim_y_pos)
         # J = [[ja, 0, jb], [0, jd, je]]; J C J^T written out.
-        ja, jb = fx / z_safe, -fx * tx / z_safe ** 2
-        jd, je = fy / z_safe, -fy * ty / z_safe ** 2
+        ja, jb = fx / z_safe, -fx * tx / z_safe**2
+        jd, je = fy / z_safe, -fy * ty / z_safe**2
         s00 = ja * ja * c00 + 2 * ja * jb * c02 + jb * jb * c22
         s01 = ja * jd * c01 + ja * je * c02 + jb * jd * c12 + jb * je * c22
         s11 = jd * jd * c11 + 2 * jd * je * c12 + je * je * c22
@@ -125,10 +147,14 @@ def project_gaussians(means: torch.Tensor, covariances: torch.Tensor, camera: Pi
         diag = torch.stack([s00, s11], dim=-1)
         diag = torch.where(valid[:, None], diag, torch.zeros_like(diag)).clamp_min(0)
         # Clamped before the int cast so an absurd footprint cannot overflow int32.
-        radius = torch.ceil(RADIUS_SIGMAS * diag.sqrt()).clamp_max(2.0 ** 30)
+        radius = torch.ceil(RADIUS_SIGMAS * diag.sqrt()).clamp_max(2.0**30)
         m2d = means2d.detach()
-        inside = ((m2d[:, 0] + radius[:, 0] > 0) & (m2d[:, 0] - radius[:, 0] < width)
-                  & (m2d[:, 1] + radius[:, 1] > 0) & (m2d[:, 1] - radius[:, 1] < height))
+        inside = (
+            (m2d[:, 0] + radius[:, 0] > 0)
+            & (m2d[:, 0] - radius[:, 0] < width)
+            & (m2d[:, 1] + radius[:, 1] > 0)
+            & (m2d[:, 1] - radius[:, 1] < height)
+        )
         visible = valid & inside
         if opacities is not None:
             visible &= opacities.detach() >= ALPHA_MIN

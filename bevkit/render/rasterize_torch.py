@@ -84,13 +84,13 @@ class _Layout:
         return tuple(part.contiguous() for part in torch.split(img, list(splits), dim=-1))
 
     def from_images(self, images, splits: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
-        """Images ``[H, W, c]`` (None for zeros) to one lane-major ``[n_pix, sum(splits)]``; padding is zero."""
+        """Images ``[H, W, c]`` (None for zeros) to one lane-major ``[n_pix, sum(splits)]``, zero-padded."""
         padded = like.new_zeros(self.n_keys, BLOCK, sum(splits))
         as_image = padded.view(self.height, self.n_blk * BLOCK, sum(splits))[:, : self.width]
         col = 0
         for img, c in zip(images, splits, strict=True):
             if img is not None:
-                as_image[..., col:col + c] = img
+                as_image[..., col : col + c] = img
             col += c
         return padded.transpose(0, 1).reshape(self.n_pix, sum(splits))
 
@@ -149,12 +149,24 @@ class _Ellipses:
         # alpha = o exp(-sigma) >= 1/255  <=>  sigma <= log(255 o).
         level = torch.log(o * 255.0).clamp_min(0.0) * (1.0 + _THRESHOLD_PAD) + _THRESHOLD_PAD
         m = means2d.detach().double()
-        return cls(mx=m[:, 0], my=m[:, 1], a=a, b=b, c=c, det=(a * c - b * b).clamp_min(1e-300),
-                   level=level, log_o=torch.log(o))
+        return cls(
+            mx=m[:, 0],
+            my=m[:, 1],
+            a=a,
+            b=b,
+            c=c,
+            det=(a * c - b * b).clamp_min(1e-300),
+            level=level,
+            log_o=torch.log(o),
+        )
 
     def select(self, index: torch.Tensor) -> _Ellipses:
-        return _Ellipses(*(torch.index_select(getattr(self, k), 0, index) for k in
-                           ("mx", "my", "a", "b", "c", "det", "level", "log_o")))
+        return _Ellipses(
+            *(
+                torch.index_select(getattr(self, k), 0, index)
+                for k in ("mx", "my", "a", "b", "c", "det", "level", "log_o")
+            )
+        )
 
     def pair_estimate(self, height: int, width: int) -> torch.Tensor:
         """Upper bound ``[M]`` on each Gaussian's pair count: its ellipse's clipped bounding box."""
@@ -186,8 +198,9 @@ def _chunk_bounds(estimate: torch.Tensor, budget: int) -> list[tuple[int, int]]:
 def _ragged_arange(counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """For ``counts [K]`` return ``owner [sum]`` and ``local [sum]`` (0..counts[k]-1 per owner)."""
     total = int(counts.sum())
-    owner = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts,
-                                    output_size=total)
+    owner = torch.repeat_interleave(
+        torch.arange(counts.numel(), device=counts.device), counts, output_size=total
+    )
     starts = torch.cumsum(counts, 0) - counts
     local = torch.arange(total, device=counts.device) - torch.index_select(starts, 0, owner)
     return owner, local
@@ -201,10 +214,16 @@ def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 def _empty_pairs(start, stop, order, layout, dtype, device, need_backward) -> _ChunkPairs:
     none_i = torch.zeros(0, dtype=torch.int32, device=device)
     none_f = torch.zeros(0, dtype=dtype, device=device)
-    pairs = _ChunkPairs(start=start, stop=stop, order=order,
-                        crow=torch.zeros(layout.n_pix + 1, dtype=torch.int32, device=device),
-                        counts=torch.zeros(layout.n_pix, dtype=torch.int64, device=device), gauss=none_i,
-                        alpha=none_f, weight=none_f)
+    pairs = _ChunkPairs(
+        start=start,
+        stop=stop,
+        order=order,
+        crow=torch.zeros(layout.n_pix + 1, dtype=torch.int32, device=device),
+        counts=torch.zeros(layout.n_pix, dtype=torch.int64, device=device),
+        gauss=none_i,
+        alpha=none_f,
+        weight=none_f,
+    )
     if need_backward:
         pairs.v_behind, pairs.v_self = none_f, none_f
         pairs.gauss_crow = torch.zeros(stop - start + 1, dtype=torch.int32, device=device)
@@ -213,8 +232,9 @@ def _empty_pairs(start, stop, order, layout, dtype, device, need_backward) -> _C
     return pairs
 
 
-def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dtype, carry_log_t,
-                  need_backward):
+def _expand_chunk(
+    ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dtype, carry_log_t, need_backward
+):
     """The pairs of the depth-sorted Gaussians ``[start, stop)`` and each pixel's summed ``log1p(-alpha)``.
 
     ``carry_log_t [n_pix]`` float64 is the log transmittance left by earlier chunks (None
@@ -237,7 +257,9 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
     seg_row = _take(row0.long(), seg_g) + seg_local
     a_s = _take(ell.a, seg_g)
     dy = seg_row.double() + 0.5 - _take(ell.my, seg_g)
-    half = torch.sqrt((2 * a_s * _take(ell.level, seg_g) - _take(ell.det, seg_g) * dy * dy).clamp_min(0)) / a_s
+    half = (
+        torch.sqrt((2 * a_s * _take(ell.level, seg_g) - _take(ell.det, seg_g) * dy * dy).clamp_min(0)) / a_s
+    )
     b_dy = _take(ell.b, seg_g) * dy
     mx_s = _take(ell.mx, seg_g)
     centre = mx_s - b_dy / a_s
@@ -255,14 +277,15 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
     q_seg_gen, q_local = _ragged_arange(n_blk_seg)
     if q_seg_gen.numel() == 0:
         return _empty_pairs(start, stop, depth_rank, layout, dtype, device, need_backward), (
-            None if carry_log_t is None else torch.zeros_like(carry_log_t))
+            None if carry_log_t is None else torch.zeros_like(carry_log_t)
+        )
     q_g_gen = _take(seg_g, q_seg_gen)
     q_blk = _take(blk0, q_seg_gen) + q_local
     key_gen = _take(seg_row, q_seg_gen) * n_blk + q_blk
     lo_gen = (_take(col0, q_seg_gen) - q_blk * BLOCK).clamp_min(0)
     hi_gen = (_take(col1, q_seg_gen) - q_blk * BLOCK).clamp_max(BLOCK - 1)
     sort_key = key_gen * Mc + _take(depth_rank, q_g_gen)
-    if n_keys * Mc < 2 ** 31:
+    if n_keys * Mc < 2**31:
         sort_key = sort_key.to(torch.int32)
     sort_key, perm = torch.sort(sort_key)  # keys are unique, so no stability is needed
     key = torch.div(sort_key.long(), Mc, rounding_mode="floor")
@@ -309,8 +332,16 @@ def _expand_chunk(ell_all: _Ellipses, start: int, stop: int, layout: _Layout, dt
     alpha.masked_fill_(excl + log_t <= LOG_T_MIN, 0.0)
     weight = alpha * excl.exp_()
     gauss_table = _take(seg_g, q_seg).to(torch.int32).expand(BLOCK, Q).reshape(-1)
-    pairs = _ChunkPairs(start=start, stop=stop, order=depth_rank, crow=crow.to(torch.int32),
-                        counts=counts, gauss=_take(gauss_table, flat), alpha=alpha, weight=weight)
+    pairs = _ChunkPairs(
+        start=start,
+        stop=stop,
+        order=depth_rank,
+        crow=crow.to(torch.int32),
+        counts=counts,
+        gauss=_take(gauss_table, flat),
+        alpha=alpha,
+        weight=weight,
+    )
 
     if need_backward:
         # dL/dsigma = alpha behind / (1 - alpha) - alpha T s (see backward); both factors are
@@ -367,7 +398,9 @@ class _BlendGaussians(torch.autograd.Function):
             pairs, chunk_log_t = _expand_chunk(ell, start, stop, layout, features.dtype, carry, need_backward)
             if pairs.weight.numel():
                 local_features = _take(features, pairs.order + start)
-                out += _csr(pairs.crow, pairs.gauss, pairs.weight, (layout.n_pix, stop - start)) @ local_features
+                out += (
+                    _csr(pairs.crow, pairs.gauss, pairs.weight, (layout.n_pix, stop - start)) @ local_features
+                )
             if carry is not None:
                 carry += chunk_log_t
             chunks.append(pairs)
@@ -397,7 +430,9 @@ class _BlendGaussians(torch.autograd.Function):
             Mc = pairs.stop - pairs.start
             index = pairs.order + pairs.start
             local_features = _take(features, index)
-            pattern = _csr(pairs.crow, pairs.gauss, torch.zeros(P, dtype=dtype, device=device), (layout.n_pix, Mc))
+            pattern = _csr(
+                pairs.crow, pairs.gauss, torch.zeros(P, dtype=dtype, device=device), (layout.n_pix, Mc)
+            )
             s = torch.sparse.sampled_addmm(pattern, grad_out, local_features.t(), beta=0.0).values()
             cum = torch.zeros(P + 1, dtype=torch.float64, device=device)
             torch.cumsum(pairs.weight * s, 0, dtype=torch.float64, out=cum[1:])
@@ -424,15 +459,24 @@ class _BlendGaussians(torch.autograd.Function):
             s_dxdy = mx * my * m0 - mx * m_y - my * m_x + m_xy
             s_dydy = my * my * m0 - 2 * my * m_y + m_yy
             g_features.index_copy_(0, index, g_local_features)
-            g_means2d.index_copy_(0, index, torch.stack([a * s_dx + b * s_dy, b * s_dx + c * s_dy], 1).to(dtype))
+            g_means2d.index_copy_(
+                0, index, torch.stack([a * s_dx + b * s_dy, b * s_dx + c * s_dy], 1).to(dtype)
+            )
             g_conics.index_copy_(0, index, torch.stack([0.5 * s_dxdx, s_dxdy, 0.5 * s_dydy], 1).to(dtype))
             g_opac.index_copy_(0, index, (-m0 / _take(opac, index).double()).to(dtype))
         return g_means2d, g_conics, g_opac, g_features, None, None, None, None
 
 
-def rasterize_sorted(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor,
-                     features: torch.Tensor, height: int, width: int,
-                     pair_budget: int = DEFAULT_PAIR_BUDGET, splits: tuple[int, ...] | None = None):
+def rasterize_sorted(
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    height: int,
+    width: int,
+    pair_budget: int = DEFAULT_PAIR_BUDGET,
+    splits: tuple[int, ...] | None = None,
+):
     """Blend visible, depth-sorted Gaussians into an image ``[H, W, C]`` (no background).
 
     Args:
@@ -458,6 +502,14 @@ def rasterize_sorted(means2d: torch.Tensor, conics: torch.Tensor, opacities: tor
         out = features.new_zeros(height, width, C) + link
         parts = tuple(torch.split(out, list(split_list), dim=-1))
     else:
-        parts = _BlendGaussians.apply(means2d.contiguous(), conics.contiguous(), opacities.contiguous(),
-                                      features.contiguous(), int(height), int(width), int(pair_budget), split_list)
+        parts = _BlendGaussians.apply(
+            means2d.contiguous(),
+            conics.contiguous(),
+            opacities.contiguous(),
+            features.contiguous(),
+            int(height),
+            int(width),
+            int(pair_budget),
+            split_list,
+        )
     return parts[0] if splits is None else parts

@@ -12,11 +12,13 @@ import numpy as np
 
 def quat_to_rotation(q) -> np.ndarray:
     w, x, y, z = np.asarray(q, dtype=np.float64) / max(np.linalg.norm(q), 1e-12)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def project_one(mean, cov, model, K, world_to_cam, width, height, eps2d=0.3, near=0.01, far=1e10):
@@ -34,7 +36,7 @@ def project_one(mean, cov, model, K, world_to_cam, width, height, eps2d=0.3, nea
         lim_y = (cy / fy + 0.15 * height / fy, (height - cy) / fy + 0.15 * height / fy)
         tx = z * min(max(x / z, -lim_x[0]), lim_x[1])
         ty = z * min(max(y / z, -lim_y[0]), lim_y[1])
-        J = np.array([[fx / z, 0.0, -fx * tx / z ** 2], [0.0, fy / z, -fy * ty / z ** 2]])
+        J = np.array([[fx / z, 0.0, -fx * tx / z**2], [0.0, fy / z, -fy * ty / z**2]])
         uv = np.array([fx * x / z + cx, fy * y / z + cy])
     cov2d = J @ R @ cov @ R.T @ J.T + eps2d * np.eye(2)
     det = cov2d[0, 0] * cov2d[1, 1] - cov2d[0, 1] ** 2
@@ -47,8 +49,20 @@ def project_one(mean, cov, model, K, world_to_cam, width, height, eps2d=0.3, nea
     return uv, conic, z, cov2d
 
 
-def render_reference(means, covs, opacities, features, model, K, world_to_cam, width, height,
-                     background=None, near=0.01, far=1e10):
+def render_reference(
+    means,
+    covs,
+    opacities,
+    features,
+    model,
+    K,
+    world_to_cam,
+    width,
+    height,
+    background=None,
+    near=0.01,
+    far=1e10,
+):
     """Render with gsplat's rules; returns ``features [H, W, C]``, ``depth [H, W]``, ``alpha [H, W]``, stats.
 
     ``stats["stopped"]`` counts pixels where the early stop (T <= 1e-4) fired and
@@ -92,8 +106,9 @@ def render_reference(means, covs, opacities, features, model, K, world_to_cam, w
     return out, depth, 1.0 - T, {"stopped": int(done.sum()), "visible": len(visible), "pairs": pairs}
 
 
-def random_scene(n, *, seed, dtype, camera="bev", opacity=(0.05, 0.95), channels=5, spread=30.0,
-                 scale=(0.25, 1.0)):
+def random_scene(
+    n, *, seed, dtype, camera="bev", opacity=(0.05, 0.95), channels=5, spread=30.0, scale=(0.25, 1.0)
+):
     """Random Gaussians as torch tensors ``means [n, 3]``, ``quats [n, 4]``, ``scales [n, 3]``,
     ``opacities [n]``, ``features [n, C]``.
 
@@ -109,7 +124,9 @@ def random_scene(n, *, seed, dtype, camera="bev", opacity=(0.05, 0.95), channels
         z = torch.rand(n, 1, generator=g) * 4.0 - 1.5
         means = torch.cat([xy, z], 1)
     else:
-        means = torch.cat([(torch.rand(n, 2, generator=g) - 0.5) * 6.0, 2.0 + 8.0 * torch.rand(n, 1, generator=g)], 1)
+        means = torch.cat(
+            [(torch.rand(n, 2, generator=g) - 0.5) * 6.0, 2.0 + 8.0 * torch.rand(n, 1, generator=g)], 1
+        )
     scales = scale[0] + (scale[1] - scale[0]) * torch.rand(n, 3, generator=g)
     quats = torch.randn(n, 4, generator=g)
     opacities = opacity[0] + (opacity[1] - opacity[0]) * torch.rand(n, generator=g)

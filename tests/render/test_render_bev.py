@@ -14,9 +14,17 @@ GRID = BEVGrid()
 def _one(x, y, z, *, opacity=0.8, sigma=0.1, height=3.0, grid=GRID):
     means = torch.tensor([[x, y, z]], dtype=torch.float64)
     cam = OrthoCamera.bev(grid, height=height, dtype=torch.float64)
-    return rasterize_gaussians(means, torch.tensor([opacity], dtype=torch.float64), torch.ones(1, 1, dtype=torch.float64),
-                               cam, grid.n_y, grid.n_x, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64),
-                               scales=torch.full((1, 3), sigma, dtype=torch.float64), backend="torch")
+    return rasterize_gaussians(
+        means,
+        torch.tensor([opacity], dtype=torch.float64),
+        torch.ones(1, 1, dtype=torch.float64),
+        cam,
+        grid.n_y,
+        grid.n_x,
+        quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64),
+        scales=torch.full((1, 3), sigma, dtype=torch.float64),
+        backend="torch",
+    )
 
 
 @pytest.mark.parametrize("row,col", [(79, 140), (0, 0), (199, 37), (100, 99), (3, 196)])
@@ -62,9 +70,17 @@ def test_the_highest_gaussian_blends_first():
     means = torch.tensor([[0.25, 0.25, 0.0], [0.25, 0.25, 2.0]], dtype=torch.float64)
     feats = torch.tensor([[1.0], [-1.0]], dtype=torch.float64)
     cam = OrthoCamera.bev(GRID, height=3.0, dtype=torch.float64)
-    out = rasterize_gaussians(means, torch.tensor([0.6, 0.6], dtype=torch.float64), feats, cam, 200, 200,
-                              quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, dtype=torch.float64),
-                              scales=torch.full((2, 3), 0.1, dtype=torch.float64), backend="torch")
+    out = rasterize_gaussians(
+        means,
+        torch.tensor([0.6, 0.6], dtype=torch.float64),
+        feats,
+        cam,
+        200,
+        200,
+        quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2, dtype=torch.float64),
+        scales=torch.full((2, 3), 0.1, dtype=torch.float64),
+        backend="torch",
+    )
     # The one at z = 2 (depth 1 m) covers the one at z = 0: -0.6 + 0.4 * 0.6 * 1.
     assert out.features[99, 99, 0].item() == pytest.approx(-0.6 + 0.4 * 0.6, abs=1e-12)
     assert out.depth[99, 99].item() == pytest.approx(0.6 * 1.0 + 0.4 * 0.6 * 3.0, abs=1e-12)

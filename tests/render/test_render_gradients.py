@@ -5,7 +5,13 @@ import torch
 from render_reference import random_scene
 
 from bevkit.geometry import BEVGrid
-from bevkit.render import OrthoCamera, PinholeCamera, quat_scale_to_covariance, rasterize_gaussians, rasterize_sorted
+from bevkit.render import (
+    OrthoCamera,
+    PinholeCamera,
+    quat_scale_to_covariance,
+    rasterize_gaussians,
+    rasterize_sorted,
+)
 
 DT = torch.float64
 GRID = BEVGrid(x_bounds=(-6.0, 6.0), y_bounds=(-6.0, 6.0), resolution=0.5)
@@ -14,7 +20,9 @@ GRID = BEVGrid(x_bounds=(-6.0, 6.0), y_bounds=(-6.0, 6.0), resolution=0.5)
 def _pinhole():
     pose = torch.eye(4, dtype=DT)
     pose[:3, 3] = torch.tensor([0.05, -0.1, 0.2], dtype=DT)
-    return PinholeCamera(torch.tensor([[20.0, 0.0, 12.3], [0.0, 21.0, 11.7], [0.0, 0.0, 1.0]], dtype=DT), pose)
+    return PinholeCamera(
+        torch.tensor([[20.0, 0.0, 12.3], [0.0, 21.0, 11.7], [0.0, 0.0, 1.0]], dtype=DT), pose
+    )
 
 
 def _outputs(r):
@@ -26,22 +34,27 @@ def _check(fn, inputs):
 
 
 def test_gradcheck_bev_quats_scales_opacities_features_background():
-    means, quats, scales, opac, feats = random_scene(12, seed=0, dtype=DT, camera="bev", spread=8.0,
-                                                     opacity=(0.3, 0.9), scale=(0.3, 1.0), channels=3)
+    means, quats, scales, opac, feats = random_scene(
+        12, seed=0, dtype=DT, camera="bev", spread=8.0, opacity=(0.3, 0.9), scale=(0.3, 1.0), channels=3
+    )
     cam = OrthoCamera.bev(GRID, height=3.0, dtype=DT)
     bg = torch.tensor([0.2, -0.4, 0.7], dtype=DT)
     inputs = [t.clone().requires_grad_() for t in (means, quats, scales, opac, feats, bg)]
 
     def fn(m, q, s, o, f, b):
-        return _outputs(rasterize_gaussians(m, o, f, cam, GRID.n_y, GRID.n_x, quats=q, scales=s, background=b,
-                                            backend="torch"))
+        return _outputs(
+            rasterize_gaussians(
+                m, o, f, cam, GRID.n_y, GRID.n_x, quats=q, scales=s, background=b, backend="torch"
+            )
+        )
 
     _check(fn, inputs)
 
 
 def test_gradcheck_pinhole_covariances():
-    means, quats, scales, opac, feats = random_scene(12, seed=1, dtype=DT, camera="pinhole", opacity=(0.3, 0.9),
-                                                     scale=(0.05, 0.25), channels=2)
+    means, quats, scales, opac, feats = random_scene(
+        12, seed=1, dtype=DT, camera="pinhole", opacity=(0.3, 0.9), scale=(0.05, 0.25), channels=2
+    )
     cov = quat_scale_to_covariance(quats, scales)
     cam = _pinhole()
     inputs = [t.clone().requires_grad_() for t in (means, cov, opac, feats)]
@@ -53,8 +66,9 @@ def test_gradcheck_pinhole_covariances():
 
 
 def test_gradcheck_pinhole_quats_scales():
-    means, quats, scales, opac, feats = random_scene(10, seed=4, dtype=DT, camera="pinhole", opacity=(0.3, 0.9),
-                                                     scale=(0.05, 0.25), channels=2)
+    means, quats, scales, opac, feats = random_scene(
+        10, seed=4, dtype=DT, camera="pinhole", opacity=(0.3, 0.9), scale=(0.05, 0.25), channels=2
+    )
     cam = _pinhole()
     inputs = [t.clone().requires_grad_() for t in (means, quats, scales)]
 
@@ -65,15 +79,17 @@ def test_gradcheck_pinhole_quats_scales():
 
 
 def test_gradcheck_bev_covariances():
-    means, quats, scales, opac, feats = random_scene(10, seed=6, dtype=DT, camera="bev", spread=8.0,
-                                                     opacity=(0.3, 0.9), scale=(0.3, 1.0), channels=2)
+    means, quats, scales, opac, feats = random_scene(
+        10, seed=6, dtype=DT, camera="bev", spread=8.0, opacity=(0.3, 0.9), scale=(0.3, 1.0), channels=2
+    )
     cov = quat_scale_to_covariance(quats, scales)
     cam = OrthoCamera.bev(GRID, height=3.0, dtype=DT)
     inputs = [t.clone().requires_grad_() for t in (means, cov)]
 
     def fn(m, c):
-        return _outputs(rasterize_gaussians(m, opac, feats, cam, GRID.n_y, GRID.n_x, covariances=c,
-                                            backend="torch"))
+        return _outputs(
+            rasterize_gaussians(m, opac, feats, cam, GRID.n_y, GRID.n_x, covariances=c, backend="torch")
+        )
 
     _check(fn, inputs)
 
@@ -92,14 +108,22 @@ def test_gradcheck_blending_with_early_stop_and_chunks(budget):
     # Without the stop, T would be the product of (1 - alpha) over every Gaussian.
     py, px = torch.meshgrid(torch.arange(12, dtype=DT) + 0.5, torch.arange(12, dtype=DT) + 0.5, indexing="ij")
     dx, dy = means2d[:, 0, None, None] - px, means2d[:, 1, None, None] - py
-    sigma = 0.5 * (conics[:, 0, None, None] * dx * dx + conics[:, 2, None, None] * dy * dy) \
+    sigma = (
+        0.5 * (conics[:, 0, None, None] * dx * dx + conics[:, 2, None, None] * dy * dy)
         + conics[:, 1, None, None] * dx * dy
+    )
     a = torch.clamp(opac[:, None, None] * torch.exp(-sigma), max=0.999)
     full_T = torch.prod(torch.where(a >= 1 / 255, 1 - a, torch.ones_like(a)), dim=0)
     assert (full_T < 1e-4).sum() > 10, "the early stop must fire in this scene"
     inputs = [t.clone().requires_grad_() for t in (means2d, conics, opac, feats)]
-    assert torch.autograd.gradcheck(lambda m, c, o, f: rasterize_sorted(m, c, o, f, 12, 12, pair_budget=budget),
-                                     inputs, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
+    assert torch.autograd.gradcheck(
+        lambda m, c, o, f: rasterize_sorted(m, c, o, f, 12, 12, pair_budget=budget),
+        inputs,
+        eps=1e-6,
+        atol=1e-6,
+        rtol=1e-4,
+        fast_mode=True,
+    )
 
 
 def test_clamped_alpha_passes_no_gradient_to_opacity():

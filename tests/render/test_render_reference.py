@@ -22,8 +22,11 @@ def _camera(kind, dtype):
 
 
 def _compare(out, ref, tol):
-    for name, got, want in (("features", out.features, ref[0]), ("depth", out.depth, ref[1]),
-                            ("alpha", out.alpha, ref[2])):
+    for name, got, want in (
+        ("features", out.features, ref[0]),
+        ("depth", out.depth, ref[1]),
+        ("alpha", out.alpha, ref[2]),
+    ):
         err = float(np.abs(got.detach().double().numpy() - want).max())
         scale = 1.0 + float(np.abs(want).max())
         assert err <= tol * scale, f"{name} differs from the reference by {err:.3g} (scale {scale:.3g})"
@@ -32,14 +35,26 @@ def _compare(out, ref, tol):
 @pytest.mark.parametrize("kind", ["bev", "pinhole"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-9), (torch.float32, 1e-5)])
 def test_random_scene_matches_brute_force(kind, dtype, tol):
-    means, quats, scales, opac, feats = random_scene(300, seed=3, dtype=dtype, camera=kind,
-                                                     scale=(0.25, 1.0) if kind == "bev" else (0.02, 0.2))
+    means, quats, scales, opac, feats = random_scene(
+        300, seed=3, dtype=dtype, camera=kind, scale=(0.25, 1.0) if kind == "bev" else (0.02, 0.2)
+    )
     cam, W, H, model = _camera(kind, dtype)
     background = torch.linspace(-0.5, 0.5, feats.shape[1], dtype=dtype)
-    out = rasterize_gaussians(means, opac, feats, cam, W, H, quats=quats, scales=scales, background=background,
-                              backend="torch")
-    ref = render_reference(means.numpy(), covariances_of(quats, scales), opac.numpy(), feats.numpy(), model,
-                           cam.intrinsics.numpy(), cam.world_to_cam.numpy(), W, H, background=background.numpy())
+    out = rasterize_gaussians(
+        means, opac, feats, cam, W, H, quats=quats, scales=scales, background=background, backend="torch"
+    )
+    ref = render_reference(
+        means.numpy(),
+        covariances_of(quats, scales),
+        opac.numpy(),
+        feats.numpy(),
+        model,
+        cam.intrinsics.numpy(),
+        cam.world_to_cam.numpy(),
+        W,
+        H,
+        background=background.numpy(),
+    )
     assert out.features.shape == (H, W, feats.shape[1]) and out.depth.shape == (H, W) == out.alpha.shape
     assert ref[3]["visible"] > 150  # the scene really renders
     _compare(out, ref, tol)
@@ -50,16 +65,28 @@ def test_random_scene_matches_brute_force(kind, dtype, tol):
 def test_early_stop_matches_brute_force(kind, budget):
     """Opaque overlapping Gaussians drive T below 1e-4; a small budget also splits the work into chunks."""
     if kind == "bev":
-        means, quats, scales, opac, feats = random_scene(400, seed=5, dtype=torch.float64, camera="bev",
-                                                         opacity=(0.6, 0.99), spread=6.0, scale=(0.5, 1.5))
+        means, quats, scales, opac, feats = random_scene(
+            400, seed=5, dtype=torch.float64, camera="bev", opacity=(0.6, 0.99), spread=6.0, scale=(0.5, 1.5)
+        )
     else:
-        means, quats, scales, opac, feats = random_scene(400, seed=5, dtype=torch.float64, camera="pinhole",
-                                                         opacity=(0.6, 0.99), scale=(0.1, 0.4))
+        means, quats, scales, opac, feats = random_scene(
+            400, seed=5, dtype=torch.float64, camera="pinhole", opacity=(0.6, 0.99), scale=(0.1, 0.4)
+        )
     cam, W, H, model = _camera(kind, torch.float64)
-    out = rasterize_gaussians(means, opac, feats, cam, W, H, quats=quats, scales=scales, backend="torch",
-                              pair_budget=budget)
-    ref = render_reference(means.numpy(), covariances_of(quats, scales), opac.numpy(), feats.numpy(), model,
-                           cam.intrinsics.numpy(), cam.world_to_cam.numpy(), W, H)
+    out = rasterize_gaussians(
+        means, opac, feats, cam, W, H, quats=quats, scales=scales, backend="torch", pair_budget=budget
+    )
+    ref = render_reference(
+        means.numpy(),
+        covariances_of(quats, scales),
+        opac.numpy(),
+        feats.numpy(),
+        model,
+        cam.intrinsics.numpy(),
+        cam.world_to_cam.numpy(),
+        W,
+        H,
+    )
     assert ref[3]["stopped"] > 20, "the scene must make the early stop fire"
     _compare(out, ref, 1e-9)
 
@@ -72,18 +99,29 @@ def test_long_pixel_lists_keep_float32_precision():
     """
     g = torch.Generator().manual_seed(11)
     n = 1000
-    means = torch.cat([torch.rand(n, 2, generator=g) * 16.0 - 8.0, torch.rand(n, 1, generator=g) * 3.0 - 1.0], 1)
+    means = torch.cat(
+        [torch.rand(n, 2, generator=g) * 16.0 - 8.0, torch.rand(n, 1, generator=g) * 3.0 - 1.0], 1
+    )
     scales = torch.full((n, 3), 50.0)
     quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(n, 4)
     opac = 0.006 + 0.002 * torch.rand(n, generator=g)
     feats = torch.randn(n, 3, generator=g)
     grid = BEVGrid(x_bounds=(-8.0, 8.0), y_bounds=(-8.0, 8.0), resolution=0.5)
     cam = OrthoCamera.bev(grid, height=3.0)
-    out = rasterize_gaussians(means, opac, feats, cam, grid.n_y, grid.n_x, quats=quats, scales=scales,
-                              backend="torch")
-    ref = render_reference(means.double().numpy(), covariances_of(quats, scales), opac.double().numpy(),
-                           feats.double().numpy(), "ortho", cam.intrinsics.numpy(), cam.world_to_cam.numpy(),
-                           grid.n_y, grid.n_x)
+    out = rasterize_gaussians(
+        means, opac, feats, cam, grid.n_y, grid.n_x, quats=quats, scales=scales, backend="torch"
+    )
+    ref = render_reference(
+        means.double().numpy(),
+        covariances_of(quats, scales),
+        opac.double().numpy(),
+        feats.double().numpy(),
+        "ortho",
+        cam.intrinsics.numpy(),
+        cam.world_to_cam.numpy(),
+        grid.n_y,
+        grid.n_x,
+    )
     assert ref[3]["pairs"].min() == n and ref[3]["stopped"] == 0
     assert ref[2].min() > 0.99  # T fell by 100x through the long lists
     _compare(out, ref, 1e-5)
@@ -94,33 +132,40 @@ def test_background_is_added_with_the_remaining_transmittance():
     cam, W, H, _ = _camera("bev", torch.float64)
     bg = torch.tensor([1.0, -2.0, 0.5, 3.0, 0.0], dtype=torch.float64)
     plain = rasterize_gaussians(means, opac, feats, cam, W, H, quats=quats, scales=scales, backend="torch")
-    with_bg = rasterize_gaussians(means, opac, feats, cam, W, H, quats=quats, scales=scales, background=bg,
-                                  backend="torch")
+    with_bg = rasterize_gaussians(
+        means, opac, feats, cam, W, H, quats=quats, scales=scales, background=bg, backend="torch"
+    )
     torch.testing.assert_close(with_bg.features, plain.features + (1 - plain.alpha)[..., None] * bg)
     torch.testing.assert_close(with_bg.depth, plain.depth)
 
 
 def test_batched_matches_one_view_at_a_time():
     dtype = torch.float64
-    means, quats, scales, opac, feats = random_scene(200, seed=9, dtype=dtype, camera="pinhole",
-                                                     scale=(0.02, 0.2))
+    means, quats, scales, opac, feats = random_scene(
+        200, seed=9, dtype=dtype, camera="pinhole", scale=(0.02, 0.2)
+    )
     cams = []
     for k in range(3):
         pose = torch.eye(4, dtype=dtype)
         pose[:3, 3] = torch.tensor([0.3 * k, -0.1 * k, 0.2], dtype=dtype)
         cams.append(PinholeCamera(torch.tensor(PINHOLE_K, dtype=dtype), pose))
-    shared = rasterize_gaussians_batched(means, opac, feats, cams, 96, 64, quats=quats, scales=scales,
-                                         backend="torch")
+    shared = rasterize_gaussians_batched(
+        means, opac, feats, cams, 96, 64, quats=quats, scales=scales, backend="torch"
+    )
     per_view_means = torch.stack([means + 0.05 * k for k in range(3)])
-    per_view = rasterize_gaussians_batched(per_view_means, opac, feats, cams, 96, 64, quats=quats, scales=scales,
-                                           backend="torch")
+    per_view = rasterize_gaussians_batched(
+        per_view_means, opac, feats, cams, 96, 64, quats=quats, scales=scales, backend="torch"
+    )
     assert shared.features.shape == (3, 64, 96, 5)
     for k, cam in enumerate(cams):
-        one = rasterize_gaussians(means, opac, feats, cam, 96, 64, quats=quats, scales=scales, backend="torch")
+        one = rasterize_gaussians(
+            means, opac, feats, cam, 96, 64, quats=quats, scales=scales, backend="torch"
+        )
         torch.testing.assert_close(shared.features[k], one.features)
         torch.testing.assert_close(shared.depth[k], one.depth)
-        own = rasterize_gaussians(per_view_means[k], opac, feats, cam, 96, 64, quats=quats, scales=scales,
-                                  backend="torch")
+        own = rasterize_gaussians(
+            per_view_means[k], opac, feats, cam, 96, 64, quats=quats, scales=scales, backend="torch"
+        )
         torch.testing.assert_close(per_view.alpha[k], own.alpha)
         torch.testing.assert_close(per_view.features[k], own.features)
     assert not torch.allclose(per_view.features[1], shared.features[1])
