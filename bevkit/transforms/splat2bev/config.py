@@ -56,7 +56,7 @@ class Splat2BEVConfig:
         distill: distil a frozen DINO teacher into the Gaussian features (needs ``teacher_weights``).
         teacher_weights: a local DINOv2 ViT-S/14 checkpoint (Meta or timm format), or None (no distillation).
         teacher_preset: architecture of the teacher, ``"vits14"`` (``"tiny"`` only for tests).
-        teacher_cache_dir: where teacher features are cached per image; None = ``$BEVKIT_CACHE`` or
+        teacher_cache_dir: where teacher features are cached per image; None = ``$BEVKIT_CACHE_DIR`` or
             ``~/.cache/bevkit``, under ``dino_teacher/``.
         loss_render, loss_depth_l1, loss_depth_silog, loss_feat: weights of the four terms.
         depth_min_valid: reference depths below this (metres) are ignored by the depth losses.

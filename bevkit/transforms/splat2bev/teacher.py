@@ -29,8 +29,8 @@ __all__ = ["DINOTeacher", "default_cache_dir", "file_sha256", "resolve_teacher"]
 
 
 def default_cache_dir() -> Path:
-    """``$BEVKIT_CACHE/dino_teacher``, else ``~/.cache/bevkit/dino_teacher``."""
-    root = os.environ.get("BEVKIT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "bevkit")
+    """``$BEVKIT_CACHE_DIR/dino_teacher``, else ``~/.cache/bevkit/dino_teacher``."""
+    root = os.environ.get("BEVKIT_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "bevkit")
     return Path(root) / "dino_teacher"
 
 
