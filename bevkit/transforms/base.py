@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+import torch
 from torch import Tensor, nn
 
 from bevkit.geometry import BEVGrid, Cameras
@@ -24,6 +25,8 @@ __all__ = [
     "TransformOutput",
     "ViewTransform",
     "TransformConfigError",
+    "cells_to_bev",
+    "contiguous_bev",
 ]
 
 # What a stage optimises: the BEV loss, the transform's own losses, or both summed.
@@ -238,3 +241,28 @@ class ViewTransform(nn.Module):
             f"name={self.name!r}, description={self.description!r}, paper_url={self.paper_url!r}, "
             f"in_channels={self.in_channels}, out_channels={self.out_channels}"
         )
+
+
+# ---------------------------------------------------------------------------- BEV layouts
+def cells_to_bev(cells: Tensor, rows: int, cols: int) -> Tensor:
+    """Cell-major features ``[B * X * Y, C]`` (row-major cells) as a contiguous ``[B, C, X, Y]`` (bev).
+
+    Done as one 2-D transpose per batch item: ATen copies 2-D transposes in cache blocks, about
+    ten times faster on CPU than the generic copy of the equivalent 4-D permute.
+    """
+    C = cells.shape[1]
+    B = cells.shape[0] // (rows * cols)
+    if B * rows * cols != cells.shape[0]:
+        raise ValueError(f"cells_to_bev: {cells.shape[0]} cells is not B x {rows} x {cols}")
+    items = [cells[b * rows * cols : (b + 1) * rows * cols].t().contiguous() for b in range(B)]
+    return (items[0].unsqueeze(0) if B == 1 else torch.stack(items)).view(B, C, rows, cols)
+
+
+def contiguous_bev(bev: Tensor) -> Tensor:
+    """``bev [B, C, X, Y]`` in the default contiguous layout; a channels-last one takes the fast path."""
+    if bev.is_contiguous():
+        return bev
+    if bev.dim() == 4 and bev.is_contiguous(memory_format=torch.channels_last):
+        B, C, X, Y = bev.shape
+        return cells_to_bev(bev.permute(0, 2, 3, 1).reshape(B * X * Y, C), X, Y)  # the reshape is a view
+    return bev.contiguous()

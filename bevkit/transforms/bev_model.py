@@ -16,7 +16,7 @@ from bevkit.data.batch import Batch
 from bevkit.geometry import BEVGrid
 from bevkit.models import BEVEncoder, BEVHeads, build_backbone
 
-from .base import TransformInputs, TransformOutput, ViewTransform
+from .base import TransformInputs, TransformOutput, ViewTransform, contiguous_bev
 from .registry import get_transform_class
 
 __all__ = ["BEVModel", "BEVModelOutput", "build_bev_model"]
@@ -107,7 +107,7 @@ class BEVModel(nn.Module):
             )
         # A transform may hand back a channels-last view; torch 2.14.1's CPU backward of a 1x1 stride-2
         # conv (the encoder's shortcut) corrupts memory on such inputs, so the encoder gets a plain layout.
-        preds = self.heads(self.bev_encoder(out.bev.contiguous()))
+        preds = self.heads(self.bev_encoder(contiguous_bev(out.bev)))
         return BEVModelOutput(preds=preds, transform=out)
 
 

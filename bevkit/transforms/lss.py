@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from bevkit.geometry import BEVGrid, Cameras, frustum_points
 
-from .base import TransformInputs, TransformOutput, ViewTransform
+from .base import TransformInputs, TransformOutput, ViewTransform, cells_to_bev
 
 __all__ = ["LSSConfig", "LSSTransform", "depth_bins", "frustum_cell_index", "lift_splat_pool", "voxel_pool"]
 
@@ -222,8 +222,8 @@ def voxel_pool(
     context_flat = context.reshape(B * N, C, h * w).transpose(1, 2).reshape(P, C)
     cell_index = cells.permute(2, 0, 1, 3, 4).reshape(D, P)
     pooled = lift_splat_pool(weights, context_flat, cell_index, B * X * Y * z_cells)  # [B * X * Y * Z, C]
-    # [B, X, Y, Z * C] -> [B, Z * C, X, Y]: the z cells become channels (z-major).
-    return pooled.view(B, X, Y, z_cells * C).permute(0, 3, 1, 2).contiguous()
+    # [B * X * Y, Z * C] -> [B, Z * C, X, Y]: the z cells become channels (z-major).
+    return cells_to_bev(pooled.view(B * X * Y, z_cells * C), X, Y)
 
 
 class LSSTransform(ViewTransform):

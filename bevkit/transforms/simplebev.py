@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from bevkit.geometry import BEVGrid, Cameras
 
-from .base import TransformInputs, TransformOutput, ViewTransform
+from .base import TransformInputs, TransformOutput, ViewTransform, contiguous_bev
 
 __all__ = [
     "SimpleBEVConfig",
@@ -286,5 +286,6 @@ class SimpleBEVTransform(ViewTransform):
         lifted, camera_count = lift_voxels(
             features, inputs.cameras, self.grid, cfg.z_levels, cfg.z_bounds, cfg.min_depth
         )
-        bev = self.compress(lifted.to(features.dtype)).contiguous()
+        # The conv keeps the channels-last layout of its input; hand back the default layout.
+        bev = contiguous_bev(self.compress(lifted.to(features.dtype)))
         return TransformOutput(bev=bev, aux={"camera_count": camera_count})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from bevkit.geometry import BEVGrid
 from bevkit.transforms import Stage, TransformConfigError, get_transform_class
@@ -63,3 +64,24 @@ def test_repr_shows_the_metadata():
     text = repr(model)
     assert "name='lss'" in text and "arxiv.org/abs/2008.05711" in text and "Lift-Splat-Shoot" in text
     assert LSSTransform.metadata()["paper_url"] == "https://arxiv.org/abs/2008.05711"
+
+
+def test_cells_to_bev_and_contiguous_bev_match_a_plain_permute():
+    from bevkit.transforms.base import cells_to_bev, contiguous_bev
+
+    cells = torch.randn(2 * 3 * 5, 4, requires_grad=True)  # B = 2, X = 3, Y = 5, C = 4; row-major cells
+    bev = cells_to_bev(cells, 3, 5)
+    expected = cells.view(2, 3, 5, 4).permute(0, 3, 1, 2)
+    assert bev.is_contiguous() and torch.equal(bev, expected)
+    assert bev[1, 2, 0, 4] == cells[1 * 15 + 0 * 5 + 4, 2]  # item 1, channel 2, row 0, col 4
+    weights = torch.randn_like(bev)
+    (grad,) = torch.autograd.grad((bev * weights).sum(), cells)
+    torch.testing.assert_close(grad, weights.permute(0, 2, 3, 1).reshape(-1, 4))
+
+    channels_last = expected.detach().contiguous(memory_format=torch.channels_last)
+    out = contiguous_bev(channels_last)
+    assert out.is_contiguous() and torch.equal(out, expected)
+    plain = torch.randn(1, 2, 3, 4)
+    assert contiguous_bev(plain) is plain
+    with pytest.raises(ValueError, match="is not B x 3 x 4"):
+        cells_to_bev(torch.randn(13, 2), 3, 4)
