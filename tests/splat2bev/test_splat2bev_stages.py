@@ -25,7 +25,7 @@ def model():
     with pytest.warns(UserWarning, match="distillation is OFF"):
         m = build_bev_model(
             "splat2bev",
-            dict(SMALL_CONFIG, joint_lr=3e-6),
+            dict(SMALL_CONFIG, pretrain_lr=2e-4, head_lr=2e-4, joint_lr=3e-6, monocular_lr=2e-6),
             backbone="tiny",
             feature_channels=16,
             bev_width=16,
@@ -49,11 +49,17 @@ def test_registry_builds_splat2bev_and_the_stage_table():
     assert Splat2BEVTransform.needs_images
     stages = Splat2BEVTransform(dict(SMALL_CONFIG, distill=False), in_channels=16, grid=GRID).stages()
     assert [(s.name, s.objective, s.epochs) for s in stages] == [
-        ("pretrain", "transform", 2),
-        ("head", "bev", 2),
-        ("joint", "bev", 2),
+        ("pretrain", "transform", 1),
+        ("head", "bev", 1),
+        ("joint", "bev", 1),
     ]
+    # Without monocular weights the ViT trains at the stage's lr; with weights (or set) at 2e-6.
+    free = Splat2BEVTransform(dict(SMALL_CONFIG, distill=False), in_channels=16, grid=GRID)
+    assert free.monocular_lr is None and set(free.stages()[0].lr) == {"default"}
+    kept = Splat2BEVTransform(dict(SMALL_CONFIG, distill=False, monocular_lr=2e-6), in_channels=16, grid=GRID)
+    assert kept.stages()[0].lr == {MONO: 2e-6, "default": 1e-3}
     paper = build_config(["transform=splat2bev", "preset=paper"]).transform
+    assert paper.monocular_lr == 2e-6
     assert (paper.pretrain_epochs, paper.head_epochs, paper.joint_epochs) == (10, 10, 20)
     assert (paper.pretrain_lr, paper.monocular_lr, paper.head_lr, paper.joint_lr) == (2e-4, 2e-6, 2e-4, 2e-6)
     assert (paper.loss_render, paper.loss_depth_l1, paper.loss_depth_silog, paper.loss_feat) == (

@@ -1,8 +1,9 @@
 """Every switch of Splat2BEV as one dataclass, with the CPU and paper presets as data.
 
-The defaults are the CPU preset: a run of all three stages on the synthetic demo world fits
-in about 15 minutes on two cores. ``preset=paper`` applies :attr:`Splat2BEVConfig.PRESETS`
-``["paper"]`` (the paper's sizes, learning rates and epoch counts) under the user's overrides.
+The defaults are the CPU preset, sized so that the three stages on the synthetic demo world
+take about 15 minutes on two cores (measured figures in ``docs/splat2bev.md``).
+``preset=paper`` applies :attr:`Splat2BEVConfig.PRESETS` ``["paper"]`` (the paper's sizes, learning
+rates and epoch counts) under the user's overrides.
 """
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ class Splat2BEVConfig:
     Stages:
         pretrain_epochs, head_epochs, joint_epochs: epochs of the three stages.
         pretrain_lr: the generator (multi-view branch, U-Net, heads, shared backbone) in pre-training.
-        monocular_lr: the monocular ViT in pre-training and joint fine-tuning.
+        monocular_lr: the monocular ViT in pre-training and joint fine-tuning; None = 2e-6 when
+            ``monocular_weights`` are given (to keep them, as the paper does) and the stage's lr otherwise
+            (a randomly initialised ViT has nothing to keep).
         head_lr: the BEV encoder and heads in the ``head`` stage.
         joint_lr: everything but the monocular branch in ``joint`` (the paper prints 2e-6).
     """
@@ -119,13 +122,13 @@ class Splat2BEVConfig:
     bev_colour_channel: bool = False
     render_backend: str = "auto"
     # ------------------------------------------------------------------ stages
-    pretrain_epochs: int = 2
-    head_epochs: int = 2
-    joint_epochs: int = 2
-    pretrain_lr: float = 2e-4
-    monocular_lr: float = 2e-6
-    head_lr: float = 2e-4
-    joint_lr: float = 2e-6
+    pretrain_epochs: int = 1
+    head_epochs: int = 1
+    joint_epochs: int = 1
+    pretrain_lr: float = 1e-3
+    monocular_lr: float | None = None
+    head_lr: float = 2e-3
+    joint_lr: float = 5e-4
 
     # Per-preset overrides (``transform.`` is prefixed by bevkit.config); "cpu" restates the defaults.
     PRESETS: ClassVar[dict[str, list[str]]] = {
@@ -136,9 +139,12 @@ class Splat2BEVConfig:
             "monocular_preset=tiny",
             "cost_volume_stride=8",
             "num_depth_candidates=32",
-            "pretrain_epochs=2",
-            "head_epochs=2",
-            "joint_epochs=2",
+            "pretrain_epochs=1",
+            "head_epochs=1",
+            "joint_epochs=1",
+            "pretrain_lr=1e-3",
+            "head_lr=2e-3",
+            "joint_lr=5e-4",
         ],
         "paper": [
             "feature_dim=128",
@@ -156,7 +162,10 @@ class Splat2BEVConfig:
             "pretrain_epochs=10",
             "head_epochs=10",
             "joint_epochs=20",
+            "pretrain_lr=2e-4",
+            "head_lr=2e-4",
             "joint_lr=2e-6",
+            "monocular_lr=2e-6",
         ],
     }
 

@@ -127,12 +127,14 @@ class Splat2BEVTransform(ViewTransform):
             if c.use_backbone_features
             else ("view_transform.generator",)
         )
-        mono = "view_transform.generator.monocular"
+        mono_lr = (
+            {} if self.monocular_lr is None else {"view_transform.generator.monocular": self.monocular_lr}
+        )
         return [
             Stage(
                 "pretrain",
                 trainable=(*generator, "view_transform.reconstruction_head"),
-                lr={mono: c.monocular_lr, "default": c.pretrain_lr},
+                lr={**mono_lr, "default": c.pretrain_lr},
                 epochs=c.pretrain_epochs,
                 objective="transform",
             ),
@@ -146,11 +148,19 @@ class Splat2BEVTransform(ViewTransform):
             Stage(
                 "joint",
                 trainable=(*generator, "bev_encoder", "heads"),
-                lr={mono: c.monocular_lr, "default": c.joint_lr},
+                lr={**mono_lr, "default": c.joint_lr},
                 epochs=c.joint_epochs,
                 objective="bev",
             ),
         ]
+
+    @property
+    def monocular_lr(self) -> float | None:
+        """The monocular branch's lr in ``pretrain`` and ``joint``; None = the stage's default lr."""
+        c: Splat2BEVConfig = self.config
+        if c.monocular_lr is not None:
+            return c.monocular_lr
+        return 2e-6 if c.monocular_weights else None
 
     def run_notes(self) -> dict[str, str]:
         """What a results file must record about this run: distillation, teacher and weights."""
