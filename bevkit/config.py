@@ -113,7 +113,8 @@ class RunConfig:
 # Presets are data: override lists applied under the user's overrides.
 PRESETS: dict[str, list[str]] = {
     # Sized for a 2-core laptop or CI: a baseline learns a clearly non-zero vehicle IoU in minutes.
-    "cpu": [],
+    # A 32-wide BEV encoder costs a third of a 64-wide one at 200 x 200 (docs/models.md).
+    "cpu": ["model.bev_width=32", "train.epochs=4"],
     # The paper's setting: 224x480, EfficientNet-b4 class backbone, 128-wide BEV features.
     "paper": [
         "model.backbone=efficientnet_b4",
