@@ -51,6 +51,8 @@ DEFAULT_PAIR_BUDGET = 1 << 22
 # Candidate ellipses use a slightly larger threshold so float rounding never drops a pixel
 # whose exact alpha reaches 1/255; the exact test then zeroes the few extra pairs.
 _THRESHOLD_PAD = 1e-3
+# Recompact a chunk's pairs when fewer than this fraction survive the early stop.
+_RECOMPACT = 0.75
 
 
 @dataclass
@@ -284,6 +286,18 @@ def _expand_chunk(
     key_gen = _take(seg_row, q_seg_gen) * n_blk + q_blk
     lo_gen = (_take(col0, q_seg_gen) - q_blk * BLOCK).clamp_min(0)
     hi_gen = (_take(col1, q_seg_gen) - q_blk * BLOCK).clamp_max(BLOCK - 1)
+    if carry_log_t is not None:
+        # A block whose pixels all stopped in earlier chunks takes no more Gaussians (gsplat
+        # ends a tile the same way); dropping its block pairs here saves all later work.
+        open_key = ~(carry_log_t.view(BLOCK, n_keys) <= LOG_T_MIN).all(0)
+        live = torch.nonzero(_take(open_key, key_gen)).squeeze(1)
+        if live.numel() < key_gen.numel():
+            q_seg_gen, q_g_gen, key_gen, lo_gen, hi_gen = (
+                _take(t, live) for t in (q_seg_gen, q_g_gen, key_gen, lo_gen, hi_gen)
+            )
+        if live.numel() == 0:
+            empty = _empty_pairs(start, stop, depth_rank, layout, dtype, device, need_backward)
+            return empty, torch.zeros_like(carry_log_t)
     sort_key = key_gen * Mc + _take(depth_rank, q_g_gen)
     if n_keys * Mc < 2**31:
         sort_key = sort_key.to(torch.int32)
@@ -331,6 +345,23 @@ def _expand_chunk(
     excl = (cum[:-1] - pair_base).to(dtype)
     alpha.masked_fill_(excl + log_t <= LOG_T_MIN, 0.0)
     weight = alpha * excl.exp_()
+    chunk_log_t = None
+    if carry_log_t is not None:
+        # Every pair counts, kept or not: a pixel that stopped here stays stopped later.
+        chunk_log_t = _take(cum, crow[1:]) - _take(cum, crow[:-1])
+    del cum, pair_base, excl, log_t
+
+    kept = alpha > 0
+    n_kept = int(kept.sum())
+    if n_kept < _RECOMPACT * P:
+        # Mostly stopped pixels (dense scenes): drop the dead pairs before the sparse matmuls.
+        kept_cum = torch.zeros(P + 1, dtype=torch.int64, device=device)
+        torch.cumsum(kept, 0, out=kept_cum[1:])
+        counts = _take(kept_cum, crow[1:]) - _take(kept_cum, crow[:-1])
+        torch.cumsum(counts, 0, out=crow[1:])
+        keep_idx = torch.nonzero(kept).squeeze(1)
+        flat, alpha, weight = _take(flat, keep_idx), _take(alpha, keep_idx), _take(weight, keep_idx)
+    del kept
     gauss_table = _take(seg_g, q_seg).to(torch.int32).expand(BLOCK, Q).reshape(-1)
     pairs = _ChunkPairs(
         start=start,
@@ -359,17 +390,19 @@ def _expand_chunk(
         pixel_table = lanes32 * n_keys + key.to(torch.int32)[None, :]
         slot = _take(slot_table.view(-1), flat).long()
         gcrow = torch.zeros(Mc + 1, dtype=torch.int64, device=device)
-        gcrow.index_add_(0, q_g_gen + 1, count_gen)
-        gcol = torch.empty(P, dtype=torch.int32, device=device)
+        if flat.numel() < P:
+            # After the recompaction a slot is its rank among the kept slots.
+            marks = torch.zeros(P, dtype=torch.int32, device=device)
+            marks.index_fill_(0, slot, 1)
+            slot = _take(torch.cumsum(marks, 0, dtype=torch.int32), slot).long() - 1
+            gcrow[1:] = torch.bincount(pairs.gauss, minlength=Mc)
+        else:
+            gcrow.index_add_(0, q_g_gen + 1, count_gen)
+        gcol = torch.empty(flat.numel(), dtype=torch.int32, device=device)
         gcol.index_copy_(0, slot, _take(pixel_table.view(-1), flat))
         pairs.gauss_crow = torch.cumsum(gcrow, 0).to(torch.int32)
         pairs.gauss_col = gcol
         pairs.gauss_slot = slot
-
-    chunk_log_t = None
-    if carry_log_t is not None:
-        # Every pair counts, kept or not: a pixel that stopped here stays stopped later.
-        chunk_log_t = _take(cum, crow[1:]) - _take(cum, crow[:-1])
     return pairs, chunk_log_t
 
 

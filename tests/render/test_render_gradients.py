@@ -94,9 +94,13 @@ def test_gradcheck_bev_covariances():
     _check(fn, inputs)
 
 
-@pytest.mark.parametrize("budget", [1 << 22, 600])
-def test_gradcheck_blending_with_early_stop_and_chunks(budget):
-    """The 2D blending alone, opaque enough for T <= 1e-4; budget 600 splits it into chunks."""
+@pytest.mark.parametrize("budget,recompact", [(1 << 22, 0.75), (600, 0.75), (1 << 22, 1.01), (600, 1.01)])
+def test_gradcheck_blending_with_early_stop_and_chunks(monkeypatch, budget, recompact):
+    """The 2D blending alone, opaque enough for T <= 1e-4; budget 600 splits it into chunks, and
+    recompact 1.01 always compacts the dropped pairs away (the Gaussian-major slots are re-ranked)."""
+    import bevkit.render.rasterize_torch as rt
+
+    monkeypatch.setattr(rt, "_RECOMPACT", recompact)
     g = torch.Generator().manual_seed(2)
     M = 14
     means2d = torch.rand(M, 2, generator=g, dtype=DT) * 3 + 4.5

@@ -169,3 +169,31 @@ def test_batched_matches_one_view_at_a_time():
         torch.testing.assert_close(per_view.alpha[k], own.alpha)
         torch.testing.assert_close(per_view.features[k], own.features)
     assert not torch.allclose(per_view.features[1], shared.features[1])
+
+
+@pytest.mark.parametrize("recompact", [0.0, 1.01])
+def test_dense_scene_in_chunks_with_and_without_recompaction(monkeypatch, recompact):
+    """Most pixels stop early: chunks skip stopped blocks; dropped pairs are compacted away or kept."""
+    import bevkit.render.rasterize_torch as rt
+
+    monkeypatch.setattr(rt, "_RECOMPACT", recompact)
+    means, quats, scales, opac, feats = random_scene(
+        900, seed=12, dtype=torch.float64, camera="bev", opacity=(0.5, 0.99), spread=8.0, scale=(0.4, 1.2)
+    )
+    cam, W, H, model = _camera("bev", torch.float64)
+    out = rasterize_gaussians(
+        means, opac, feats, cam, W, H, quats=quats, scales=scales, backend="torch", pair_budget=4000
+    )
+    ref = render_reference(
+        means.numpy(),
+        covariances_of(quats, scales),
+        opac.numpy(),
+        feats.numpy(),
+        model,
+        cam.intrinsics.numpy(),
+        cam.world_to_cam.numpy(),
+        W,
+        H,
+    )
+    assert ref[3]["stopped"] > 200
+    _compare(out, ref, 1e-9)
