@@ -74,7 +74,7 @@ def test_tasks_aliases_and_errors():
 def test_fingerprint_tracks_model_fields_only():
     a = config_fingerprint(cfg())
     assert a == config_fingerprint(cfg("train.epochs=9", "data.num_workers=0"))
-    assert a != config_fingerprint(cfg("model.bev_width=32"))
+    assert a != config_fingerprint(cfg("model.bev_width=16"))
     assert a != config_fingerprint(cfg("transform.height=5"))
     assert a != config_fingerprint(cfg("task=lane"))
     assert config_to_dict(cfg())["data"]["protocol"]["input_size"] == [224, 480]
