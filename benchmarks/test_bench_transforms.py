@@ -243,11 +243,13 @@ def simplebev_case(impl: str, mode: str):
     features = torch.randn(1, 6, 128, 28, 60, requires_grad=True)
     cams = nuscenes_rig(224, 480).scaled(8)
     fn = SIMPLEBEV_IMPLS[impl]
+    with torch.no_grad():  # the upstream gradient exists before the call, in the output's own layout
+        grad = torch.randn_like(fn(features, cams)) if mode == "forward_backward" else None
 
     def run():
         bev = fn(features, cams)
         if mode == "forward_backward":
-            bev.backward(torch.ones_like(bev))
+            bev.backward(grad)
             features.grad = None
         return bev
 

@@ -130,7 +130,8 @@ def _csr_transpose(matrix: Tensor) -> Tensor:
     rows_count, cols_count = matrix.shape
     crow, col, values = matrix.crow_indices(), matrix.col_indices(), matrix.values()
     row = torch.repeat_interleave(torch.arange(rows_count, device=col.device), crow.diff())
-    order = torch.argsort(col, stable=True)
+    keys = col.to(torch.int32) if cols_count < 2**31 else col  # int32 keys sort about twice as fast
+    order = torch.argsort(keys, stable=True)
     crow_t = torch.zeros(cols_count + 1, dtype=crow.dtype, device=crow.device)
     crow_t[1:] = torch.bincount(col, minlength=cols_count).cumsum(0)
     return _csr(crow_t, row[order], values[order], (cols_count, rows_count))
@@ -189,20 +190,29 @@ def bilinear_lift_matrix(
     return BilinearLift(matrix=matrix, camera_count=camera_count)
 
 
+def _spmm(matrix: Tensor, dense: Tensor) -> Tensor:
+    """``matrix @ dense`` for a CSR ``matrix``, written straight into a fresh output.
+
+    ``torch.addmm(out, S, D, beta=0, out=out)`` skips the zero fill and the extra copy of the
+    plain ``S @ D`` path, which on CPU cost more than the product itself.
+    """
+    dense = dense.to(matrix.dtype).contiguous()
+    out = dense.new_empty(matrix.shape[0], dense.shape[1])
+    with torch.autocast(dense.device.type, enabled=False):  # sparse products stay in fp32
+        return torch.addmm(out, matrix, dense, beta=0, out=out)
+
+
 class _SparseLift(torch.autograd.Function):
     """``S @ features`` with ``S`` fixed (geometry only), backward ``S^T @ grad``."""
 
     @staticmethod
     def forward(ctx, features: Tensor, lift: BilinearLift) -> Tensor:
         ctx.lift = lift
-        with torch.autocast(features.device.type, enabled=False):  # sparse products stay in fp32
-            return lift.matrix @ features
+        return _spmm(lift.matrix, features)
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        matrix_t = ctx.lift.transposed()
-        with torch.autocast(grad_out.device.type, enabled=False):
-            return matrix_t @ grad_out.to(matrix_t.dtype).contiguous(), None
+        return _spmm(ctx.lift.transposed(), grad_out), None
 
 
 def lift_voxels(
