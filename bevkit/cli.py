@@ -1,6 +1,9 @@
 """The ``bevkit`` command: argument parsing only; the work happens in the library.
 
     bevkit train transform=splat2bev [KEY=VALUE ...]
+    bevkit eval checkpoint=PATH [KEY=VALUE ...]
+    bevkit compare --tasks vehicle,ped,lane [--transforms lss,simplebev,splat2bev] [--reported]
+    bevkit compare --ablation splat2bev
     bevkit data synth --out DIR --scenes N --samples M --seed S
     bevkit data show --out FILE.png [data.root=DIR ...]
     bevkit transforms list [--check]
@@ -38,6 +41,41 @@ def _cmd_train(args) -> int:
                 print(f"  after stage {stage}: {ious}")
         for stage, path in result.checkpoints.items():
             print(f"  checkpoint {stage}: {path}")
+    return 0
+
+
+def _cmd_eval(args) -> int:
+    from bevkit.eval.evaluate import evaluate_checkpoint
+
+    evaluation = evaluate_checkpoint(None, args.overrides, results_dir=args.results_dir, runs=args.runs,
+                                     measure_memory=not args.no_memory, progress=not args.quiet)
+    result = evaluation.result
+    print(f"bevkit eval: {result['transform']} -> {evaluation.path}")
+    for task, by_vis in result["iou"].items():
+        cells = ", ".join(f"{vis} IoU@0.5 {100 * m['iou@0.5']:.1f}" for vis, m in by_vis.items())
+        print(f"  {task}: {cells}")
+    latency = result.get("latency_ms") or {}
+    if latency:
+        print(f"  latency {latency.get('median', float('nan')):.1f} ms on {result.get('device')}")
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from bevkit.compare import run_compare
+
+    result = run_compare(
+        tasks=args.tasks, transforms=args.transforms, sizes=args.sizes, preset=args.preset,
+        epochs=args.epochs, max_steps_per_epoch=args.max_steps_per_epoch, overrides=args.overrides,
+        ablation=args.ablation, per_task=args.per_task, include=args.include, results_dir=args.results_dir,
+        runs_dir=args.runs_dir, out_dir=args.out, reported=args.reported,
+        allow_mixed_protocols=args.allow_mixed_protocols, retrain=args.retrain, runs=args.runs,
+        measure_memory=not args.no_memory, pictures=not args.no_pictures, progress=not args.quiet,
+        keep_going=args.keep_going,
+    )
+    print(result.terminal)
+    for kind, path in result.files.items():
+        print(f"  {kind}: {path}")
+    print(f"bevkit compare: {len(result.runs)} runs in {result.seconds / 60:.1f} min")
     return 0
 
 
@@ -96,6 +134,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*",
                    help="config overrides, e.g. transform=lss task=vehicle train.epochs=2")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint: bevkit eval checkpoint=PATH [KEY=VALUE ...]")
+    p.add_argument("overrides", nargs="*",
+                   help="checkpoint=PATH, then data.* / task= / data.protocol.min_visibility=1 overrides")
+    p.add_argument("--results-dir", default="results", help="where the result JSON is written")
+    p.add_argument("--runs", type=int, default=10, help="timed batch-1 forward passes for the latency")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurement")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("compare", help="train-or-reuse, evaluate, print the paper's tables")
+    p.add_argument("--tasks", default="vehicle,pedestrian,lane", help="e.g. vehicle,ped,lane")
+    p.add_argument("--transforms", default="lss,simplebev,splat2bev", help="registered names or plugins")
+    p.add_argument("--sizes", default="224x480", help="input sizes, e.g. 224x480,448x800")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="the shared budget")
+    p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+    p.add_argument("--max-steps-per-epoch", type=int, default=None)
+    p.add_argument("--ablation", default=None, metavar="TRANSFORM", help="run TRANSFORM's ablations instead")
+    p.add_argument("--per-task", action="store_true", help="one model per task, not one multi-head")
+    p.add_argument("--include", nargs="*", default=(), help="extra result JSON files to show as rows")
+    p.add_argument("--results-dir", default="results")
+    p.add_argument("--runs-dir", default="runs/compare")
+    p.add_argument("--out", default=None, help="folder for tables and pictures")
+    p.add_argument("--reported", action="store_true", help="add the published numbers as a labelled block")
+    p.add_argument("--allow-mixed-protocols", action="store_true",
+                   help="footnote, instead of refusing, results of different protocols in one column")
+    p.add_argument("--retrain", action="store_true", help="train and evaluate again even if a result exists")
+    p.add_argument("--runs", type=int, default=10, help="timed forward passes for the latency")
+    p.add_argument("--no-memory", action="store_true")
+    p.add_argument("--no-pictures", action="store_true")
+    p.add_argument("--keep-going", action="store_true", help="show a failed run as '-' and go on")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("overrides", nargs="*", help="KEY=VALUE items applied to every run")
+    p.set_defaults(func=_cmd_compare)
 
     data = sub.add_parser("data", help="the synthetic world and data pictures").add_subparsers(
         dest="data_command", required=True)
