@@ -70,3 +70,15 @@ def test_train_default_command_runs_one_step(tmp_path):
                    "train.max_steps_per_epoch=1", "data.max_val_samples=1", "data.num_workers=0")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "vehicle IoU@0.5" in proc.stdout
+
+
+def test_eval_missing_checkpoint_is_one_line_error(tmp_path, capsys):
+    assert main(["eval", f"checkpoint={tmp_path / 'missing.pt'}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "does not exist" in err
+
+
+def test_compare_unknown_transform_lists_the_registered_ones(capsys):
+    assert main(["compare", "--tasks", "vehicle", "--transforms", "lss,nosuch"]) == 2
+    err = capsys.readouterr().err
+    assert "nosuch" in err and "simplebev" in err
