@@ -197,6 +197,47 @@ def _chunk_bounds(estimate: torch.Tensor, budget: int) -> list[tuple[int, int]]:
     return bounds
 
 
+def _open_members(ell: _Ellipses, start: int, stop: int, layout: _Layout, carry_log_t) -> torch.Tensor:
+    """Chunk-relative indices of the Gaussians in ``[start, stop)`` whose box meets an unstopped block.
+
+    A block is open while one of its pixels has log T above log 1e-4; a Gaussian whose
+    bounding box covers only stopped blocks cannot change the image (gsplat ends a tile the
+    same way), so later chunks of a dense scene skip most Gaussians before any expansion.
+    """
+    H, n_blk = layout.height, layout.n_blk
+    open_blk = ~(carry_log_t.view(BLOCK, H, n_blk) <= LOG_T_MIN).all(0)
+    integral = torch.zeros(H + 1, n_blk + 1, dtype=torch.int32, device=carry_log_t.device)
+    integral[1:, 1:] = open_blk.to(torch.int32).cumsum(0).cumsum(1)
+    sl = slice(start, stop)
+    ex = torch.sqrt(2 * ell.level[sl] * ell.c[sl] / ell.det[sl])
+    ey = torch.sqrt(2 * ell.level[sl] * ell.a[sl] / ell.det[sl])
+    r0 = torch.ceil(ell.my[sl] - ey - 0.5).clamp(0, H).long()
+    r1 = (torch.floor(ell.my[sl] + ey - 0.5).clamp(-1, H - 1) + 1).long()
+    b0 = torch.div(
+        torch.ceil(ell.mx[sl] - ex - 0.5).clamp(0, layout.width), BLOCK, rounding_mode="floor"
+    ).long()
+    b1 = (
+        (
+            torch.div(
+                torch.floor(ell.mx[sl] + ex - 0.5).clamp(-1, layout.width - 1), BLOCK, rounding_mode="floor"
+            )
+            + 1
+        )
+        .long()
+        .clamp_min(b0)
+    )
+    r1 = r1.clamp_min(r0)
+    flat = integral.view(-1)
+    n1 = n_blk + 1
+    count = (
+        _take(flat, r1 * n1 + b1)
+        - _take(flat, r0 * n1 + b1)
+        - _take(flat, r1 * n1 + b0)
+        + _take(flat, r0 * n1 + b0)
+    )
+    return torch.nonzero(count > 0).squeeze(1)
+
+
 def _ragged_arange(counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """For ``counts [K]`` return ``owner [sum]`` and ``local [sum]`` (0..counts[k]-1 per owner)."""
     total = int(counts.sum())
@@ -228,7 +269,7 @@ def _empty_pairs(start, stop, order, layout, dtype, device, need_backward) -> _C
     )
     if need_backward:
         pairs.v_behind, pairs.v_self = none_f, none_f
-        pairs.gauss_crow = torch.zeros(stop - start + 1, dtype=torch.int32, device=device)
+        pairs.gauss_crow = torch.zeros(order.numel() + 1, dtype=torch.int32, device=device)
         pairs.gauss_col = none_i
         pairs.gauss_slot = torch.zeros(0, dtype=torch.int64, device=device)
     return pairs
@@ -244,12 +285,19 @@ def _expand_chunk(
     """
     device = ell_all.mx.device
     H, W, n_blk, n_keys = layout.height, layout.width, layout.n_blk, layout.n_keys
-    Mc = stop - start
+    span = stop - start
+    members = torch.arange(span, device=device)
+    if carry_log_t is not None:
+        members = _open_members(ell_all, start, stop, layout, carry_log_t)
     # Local numbering in image order; depth_rank[i] is local Gaussian i's rank in depth.
-    mx_d, my_d = ell_all.mx[start:stop], ell_all.my[start:stop]
+    mx_d, my_d = _take(ell_all.mx, members + start), _take(ell_all.my, members + start)
     image_key = (torch.floor(my_d).clamp(0, H - 1) * W + torch.floor(mx_d).clamp(0, W - 1)).long()
-    depth_rank = torch.sort(image_key, stable=True)[1]
+    depth_rank = _take(members, torch.sort(image_key, stable=True)[1])
+    Mc = depth_rank.numel()
     ell = ell_all.select(depth_rank + start)
+    if Mc == 0:
+        empty = _empty_pairs(start, stop, depth_rank, layout, dtype, device, need_backward)
+        return empty, None if carry_log_t is None else torch.zeros_like(carry_log_t)
 
     # Row spans of each ellipse (pixel centres at +0.5), in float64.
     ey = torch.sqrt(2 * ell.level * ell.a / ell.det)
@@ -298,11 +346,11 @@ def _expand_chunk(
         if live.numel() == 0:
             empty = _empty_pairs(start, stop, depth_rank, layout, dtype, device, need_backward)
             return empty, torch.zeros_like(carry_log_t)
-    sort_key = key_gen * Mc + _take(depth_rank, q_g_gen)
-    if n_keys * Mc < 2**31:
+    sort_key = key_gen * span + _take(depth_rank, q_g_gen)
+    if n_keys * span < 2**31:
         sort_key = sort_key.to(torch.int32)
     sort_key, perm = torch.sort(sort_key)  # keys are unique, so no stability is needed
-    key = torch.div(sort_key.long(), Mc, rounding_mode="floor")
+    key = torch.div(sort_key.long(), span, rounding_mode="floor")
     q_seg = _take(q_seg_gen, perm)
     lo, hi = _take(lo_gen, perm), _take(hi_gen, perm)
     Q = key.numel()
@@ -432,7 +480,8 @@ class _BlendGaussians(torch.autograd.Function):
             if pairs.weight.numel():
                 local_features = _take(features, pairs.order + start)
                 out += (
-                    _csr(pairs.crow, pairs.gauss, pairs.weight, (layout.n_pix, stop - start)) @ local_features
+                    _csr(pairs.crow, pairs.gauss, pairs.weight, (layout.n_pix, pairs.order.numel()))
+                    @ local_features
                 )
             if carry is not None:
                 carry += chunk_log_t
@@ -460,7 +509,7 @@ class _BlendGaussians(torch.autograd.Function):
             P = pairs.weight.numel()
             if P == 0:
                 continue
-            Mc = pairs.stop - pairs.start
+            Mc = pairs.order.numel()
             index = pairs.order + pairs.start
             local_features = _take(features, index)
             pattern = _csr(
