@@ -172,20 +172,42 @@ def test_bench_scaling_with_footprint(benchmark, sigma):
 
 
 _PEAK_SCRIPT = """
-import json, resource, sys, torch
+import json, os, sys, threading, time, torch
 sys.path.insert(0, {here!r})
 torch.set_num_threads(2)
 from test_bench_render import bev_scene, _bev_step
+
+page = os.sysconf("SC_PAGE_SIZE")
+
+
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * page
+
+
 step = _bev_step(bev_scene(40_000))
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+peak, done = [0], [False]
+
+
+def sample():
+    while not done[0]:
+        peak[0] = max(peak[0], rss())
+        time.sleep(0.0005)
+
+
+before = rss()
+sampler = threading.Thread(target=sample)
+sampler.start()
 step()
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({{"before_mib": before / 1024, "after_mib": after / 1024}}))
+done[0] = True
+sampler.join()
+print(json.dumps({{"before_mib": before / 2**20, "peak_mib": max(peak[0], rss()) / 2**20}}))
 """
 
 
 def test_bench_bev_40k_peak_memory(benchmark):
-    """Peak RSS growth of one forward + backward (40k Gaussians, C = 64) in a fresh process."""
+    """Peak resident memory added by one forward + backward (40k Gaussians, C = 64), sampled every 0.5 ms
+    in a fresh process (``ru_maxrss`` is useless here: importing torch peaks higher than a step)."""
     code = _PEAK_SCRIPT.format(here=os.path.dirname(os.path.abspath(__file__)))
     result = {}
 
@@ -195,8 +217,8 @@ def test_bench_bev_40k_peak_memory(benchmark):
 
     benchmark.pedantic(measure, rounds=1, iterations=1)
     benchmark.extra_info.update(result)
-    benchmark.extra_info["step_peak_mib"] = result["after_mib"] - result["before_mib"]
-    assert result["after_mib"] - result["before_mib"] < 1024, "one step must stay under 1 GB"
+    benchmark.extra_info["step_peak_mib"] = result["peak_mib"] - result["before_mib"]
+    assert result["peak_mib"] - result["before_mib"] < 1024, "one step must stay under 1 GB"
 
 
 def test_bench_machine_matmul(benchmark):
