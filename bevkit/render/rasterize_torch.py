@@ -16,7 +16,8 @@ How it runs (details and measurements in ``docs/rasteriser.md``):
    grouped by pixel (lane-major pixel numbering, see ``_Layout``) and front to back.
 4. The transmittance is a segmented prefix sum of ``log1p(-alpha)`` accumulated in float64
    (a float32 prefix over millions of pairs loses it); the early stop and the exact 1/255
-   test zero a pair's alpha and weight in place, so no second compaction is needed.
+   test zero a pair's alpha and weight in place, and when most pairs are dead (dense
+   scenes) they are compacted away.
 5. The image is ``W @ features`` with ``W`` the CSR matrix of blending weights
    ``alpha T`` (an MKL sparse matmul on CPU).
 6. The backward reuses the saved weights: ``s = G . f`` per pair (a sampled matmul), a
@@ -28,7 +29,8 @@ Inside a chunk Gaussians are indexed in image order (by the pixel under their me
 the sparse matmuls and the permutation between pixel-major and Gaussian-major order read
 memory nearly in sequence. Work is split into chunks of consecutive depth-sorted Gaussians
 whose pair estimate fits ``pair_budget``; each pixel's log transmittance carries from one
-chunk to the next, so memory stays bounded whatever the footprints.
+chunk to the next, so memory stays bounded whatever the footprints, and a later chunk skips
+the Gaussians and blocks that only cover pixels which already stopped.
 """
 
 from __future__ import annotations
@@ -111,8 +113,9 @@ class _ChunkPairs:
     """The (pixel, Gaussian) pairs of one chunk: CSR over lane-major pixels, each pixel front to back.
 
     Gaussians are numbered in the chunk's image order: local index ``i`` is the Gaussian
-    ``start + order[i]``. Pairs dropped by the early stop or by the exact 1/255 test keep
-    their slot with ``alpha = weight = 0``. ``gauss_crow``, ``gauss_col`` and ``gauss_slot``
+    ``start + order[i]`` (Gaussians a later chunk skips have no local index). Pairs dropped
+    by the early stop or by the exact 1/255 test have ``alpha = weight = 0`` unless the
+    chunk was recompacted. ``gauss_crow``, ``gauss_col`` and ``gauss_slot``
     describe the same pairs in Gaussian-major order, for the backward.
     """
 
