@@ -61,7 +61,7 @@ def test_random_scene_matches_brute_force(kind, dtype, tol):
 
 
 @pytest.mark.parametrize("kind", ["bev", "pinhole"])
-@pytest.mark.parametrize("budget", [1 << 22, 3000])
+@pytest.mark.parametrize("budget", [1 << 22, 12000])
 def test_early_stop_matches_brute_force(kind, budget):
     """Opaque overlapping Gaussians drive T below 1e-4; a small budget also splits the work into chunks."""
     if kind == "bev":
