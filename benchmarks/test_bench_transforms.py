@@ -14,6 +14,10 @@ Run: .venv/bin/pytest benchmarks/test_bench_transforms.py --benchmark-enable -q
 
 Peak memory (``extra_info["peak_mb"]``) is measured in a fresh process per case, see
 :func:`fresh_process_peak_mb`: what one run adds to the resident set, inputs and weights excluded.
+
+On a busy machine, ``python benchmarks/test_bench_transforms.py --cpu-time [CASE ...]`` prints
+the single-thread process CPU time of the lifting cases (or of the named ``CASES`` keys such as
+``forward|lss`` or ``train|simplebev``), which waiting for a core does not inflate.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 import warnings
 
 import numpy as np
@@ -388,7 +393,45 @@ CASES = {
     "train": train_step_case,
 }
 
-if __name__ == "__main__":  # the child of fresh_process_peak_mb
-    if len(sys.argv) != 3 or sys.argv[1] != "--peak":
-        raise SystemExit("usage: python benchmarks/test_bench_transforms.py --peak CASE (see CASES)")
-    _probe(sys.argv[2])
+
+def cpu_time_table(cases: list[str], runs: int = 5) -> list[tuple[str, float]]:
+    """Minimum process CPU time in ms of each case at ONE thread, after a warm-up run.
+
+    A load-robust figure for a busy machine: it leaves out the time spent waiting for a core,
+    which wall-clock timings under load are full of, and bounds a quiet machine's
+    single-thread wall time from above only by cache and memory-bandwidth interference.
+    """
+    torch.set_num_threads(1)
+    table = []
+    for case in cases:
+        run = CASES[case.split("|")[0]](*case.split("|")[1:])
+        run()
+        best = float("inf")
+        for _ in range(runs):
+            start = time.process_time()
+            run()
+            best = min(best, time.process_time() - start)
+        table.append((case, round(best * 1e3, 1)))
+    return table
+
+
+LIFTING_CASES = [
+    *(
+        f"lss|{impl}|{size}|{mode}"
+        for impl in LSS_IMPLS
+        for size in LSS_SIZES
+        for mode in ("forward", "forward_backward")
+    ),
+    *(f"simplebev|{impl}|{mode}" for impl in SIMPLEBEV_IMPLS for mode in ("forward", "forward_backward")),
+]
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--peak":  # the child of fresh_process_peak_mb
+        _probe(sys.argv[2])
+    elif len(sys.argv) >= 2 and sys.argv[1] == "--cpu-time":
+        for case, ms in cpu_time_table(sys.argv[2:] or LIFTING_CASES):
+            print(f"{case:45s} {ms:10.1f} ms CPU (1 thread)")
+    else:
+        raise SystemExit(
+            "usage: python benchmarks/test_bench_transforms.py --peak CASE | --cpu-time [CASE ...]"
+        )
