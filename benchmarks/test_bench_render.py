@@ -1,7 +1,9 @@
 """Benchmarks of the torch rasteriser: forward plus backward, 2 threads.
 
 Run with ``.venv/bin/pytest benchmarks/test_bench_render.py --benchmark-enable -q``; the
-figures and the machine are in ``docs/rasteriser.md``. Each case records its pair count in
+figures and the machine are in ``docs/rasteriser.md``. ``BEVKIT_BENCH_THREADS=1`` with
+``--benchmark-timer=time.process_time`` measures single-thread CPU time instead, which a
+busy shared machine distorts far less than wall time. Each case records its pair count in
 ``extra_info``; ``test_bench_bev_40k_peak_memory`` measures the peak resident memory of one
 step in a fresh process.
 """
@@ -20,7 +22,8 @@ import torch
 from bevkit.geometry import BEVGrid, invert_rigid, make_transform
 from bevkit.render import OrthoCamera, PinholeCamera, rasterize_gaussians, rasterize_gaussians_batched
 
-torch.set_num_threads(2)
+THREADS = int(os.environ.get("BEVKIT_BENCH_THREADS", "2"))
+torch.set_num_threads(THREADS)
 
 
 def bev_scene(n: int, *, sigma=(0.25, 1.0), channels=64, seed=0):
@@ -174,7 +177,7 @@ def test_bench_scaling_with_footprint(benchmark, sigma):
 _PEAK_SCRIPT = """
 import json, os, sys, threading, time, torch
 sys.path.insert(0, {here!r})
-torch.set_num_threads(2)
+torch.set_num_threads({threads})
 from test_bench_render import bev_scene, _bev_step
 
 page = os.sysconf("SC_PAGE_SIZE")
@@ -208,7 +211,7 @@ print(json.dumps({{"before_mib": before / 2**20, "peak_mib": max(peak[0], rss())
 def test_bench_bev_40k_peak_memory(benchmark):
     """Peak resident memory added by one forward + backward (40k Gaussians, C = 64), sampled every 0.5 ms
     in a fresh process (``ru_maxrss`` is useless here: importing torch peaks higher than a step)."""
-    code = _PEAK_SCRIPT.format(here=os.path.dirname(os.path.abspath(__file__)))
+    code = _PEAK_SCRIPT.format(here=os.path.dirname(os.path.abspath(__file__)), threads=THREADS)
     result = {}
 
     def measure():
