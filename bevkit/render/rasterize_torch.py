@@ -429,8 +429,11 @@ def _expand_chunk(
         # dL/dsigma = alpha behind / (1 - alpha) - alpha T s (see backward); both factors are
         # zero where gsplat's 0.999 clamp holds alpha constant, and for dropped pairs.
         clamped = alpha >= ALPHA_MAX
-        pairs.v_behind = (alpha / (1.0 - alpha)).masked_fill_(clamped, 0.0)
-        pairs.v_self = weight.masked_fill(clamped, 0.0)
+        pairs.v_behind = alpha / (1.0 - alpha)
+        pairs.v_self = weight
+        if bool(clamped.any()):
+            pairs.v_behind.masked_fill_(clamped, 0.0)
+            pairs.v_self = weight.masked_fill(clamped, 0.0)
         # A pair's Gaussian-major slot: its block pair's start in generation order plus its
         # lane's offset inside the span; the Gaussian-major columns are the pixels.
         count_gen = hi_gen - lo_gen + 1
