@@ -95,8 +95,10 @@ def _bev_step(scene):
     return step
 
 
-def _pair_count(scene) -> int:
-    """Blended pairs (alpha >= 1/255, before the early stop) of one BEV render, from the rasteriser itself."""
+def _pair_counts(scene) -> dict:
+    """Pairs of one BEV render, counted by the rasteriser itself: inside the alpha >= 1/255
+    ellipses (``candidate_pairs``, what the expansion handles) and blended before the early
+    stop (``kept_pairs``)."""
     import bevkit.render.rasterize_torch as rt
 
     counted = []
@@ -104,7 +106,7 @@ def _pair_count(scene) -> int:
 
     def counting(*args, **kwargs):
         pairs, log_t = expand(*args, **kwargs)
-        counted.append(int((pairs.alpha > 0).sum()))
+        counted.append((pairs.n_candidates, int((pairs.alpha > 0).sum())))
         return pairs, log_t
 
     rt._expand_chunk = counting
@@ -124,7 +126,7 @@ def _pair_count(scene) -> int:
             )
     finally:
         rt._expand_chunk = expand
-    return sum(counted)
+    return {"candidate_pairs": sum(c for c, _ in counted), "kept_pairs": sum(k for _, k in counted)}
 
 
 def _run(benchmark, step, rounds=5):
@@ -133,13 +135,13 @@ def _run(benchmark, step, rounds=5):
 
 def test_bench_bev_40k(benchmark):
     scene = bev_scene(40_000)
-    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    benchmark.extra_info.update(_pair_counts(scene))
     _run(benchmark, _bev_step(scene))
 
 
 def test_bench_bev_160k(benchmark):
     scene = bev_scene(160_000)
-    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    benchmark.extra_info.update(_pair_counts(scene))
     _run(benchmark, _bev_step(scene), rounds=3)
 
 
@@ -163,14 +165,14 @@ def test_bench_six_views_32k_each(benchmark):
 @pytest.mark.parametrize("n", [10_000, 20_000, 40_000, 80_000])
 def test_bench_scaling_with_n(benchmark, n):
     scene = bev_scene(n)
-    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    benchmark.extra_info.update(_pair_counts(scene))
     _run(benchmark, _bev_step(scene), rounds=3)
 
 
 @pytest.mark.parametrize("sigma", [(0.125, 0.5), (0.5, 2.0), (1.0, 4.0)])
 def test_bench_scaling_with_footprint(benchmark, sigma):
     scene = bev_scene(40_000, sigma=sigma)
-    benchmark.extra_info["kept_pairs"] = _pair_count(scene)
+    benchmark.extra_info.update(_pair_counts(scene))
     _run(benchmark, _bev_step(scene), rounds=3)
 
 

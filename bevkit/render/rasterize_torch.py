@@ -129,6 +129,7 @@ class _ChunkPairs:
     weight: torch.Tensor  # [P], alpha times the transmittance in front of the pair
     v_behind: torch.Tensor | None = None  # [P], alpha / (1 - alpha), 0 where clamped
     v_self: torch.Tensor | None = None  # [P], weight, 0 where clamped
+    n_candidates: int = 0  # pairs inside the ellipses before the recompaction, for diagnostics
     gauss_crow: torch.Tensor | None = None  # [Mc + 1] int32
     gauss_col: torch.Tensor | None = None  # [P] int32, Gaussian-major order
     gauss_slot: torch.Tensor | None = None  # [P] int64, each pair's Gaussian-major position
@@ -423,6 +424,7 @@ def _expand_chunk(
         gauss=_take(gauss_table, flat),
         alpha=alpha,
         weight=weight,
+        n_candidates=P,
     )
 
     if need_backward:
