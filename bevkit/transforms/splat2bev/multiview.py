@@ -103,34 +103,38 @@ def plane_sweep_cost_volume(features: Tensor, cameras: Cameras, depths: Tensor, 
     K_nb = _gather_views(intr, neighbours)  # [B, N, K, 3, 3]
     T = e2c_nb @ c2e.unsqueeze(2)
     R, t = T[..., :3, :3], T[..., :3, 3]
-    # p_j = z R r + t, projected: [B, N, K, D, P, 3]
-    Rr = torch.einsum("bnkij,bnpj->bnkpi", R, rays_cam)
-    p = depths.to(dt).view(1, 1, 1, D, 1, 1) * Rr.unsqueeze(3) + t[:, :, :, None, None, :]
-    pix = torch.einsum("bnkij,bnkdpj->bnkdpi", K_nb, p)
-    z = pix[..., 2]
-    u = pix[..., 0] / z.clamp_min(1e-6)
-    v = pix[..., 1] / z.clamp_min(1e-6)
-    inside = (z > 1e-3) & (u >= 0) & (u <= w) & (v >= 0) & (v <= h)
-    grid = torch.stack([2.0 * u / w - 1.0, 2.0 * v / h - 1.0], dim=-1)  # align_corners=False
-    grid = torch.where(inside.unsqueeze(-1), grid, torch.full_like(grid, -2.0))  # outside -> zeros padding
+    Rr = torch.einsum("bnkij,bnpj->bnkpi", R, rays_cam)  # the rays in the neighbour's frame
     feats_nb = _gather_views(features, neighbours).reshape(B * N * K, C, h, w)
-    grid = grid.reshape(B * N * K, D, h, w, 2)
-    # Depth chunks bound the sampled [B N K, C, d, h, w] block; with grad they are recomputed in the
-    # backward pass (checkpointing) instead of kept, so memory does not grow with D.
+    # Depth chunks bound both the projected geometry and the sampled [B N K, C, d, h, w] block; with
+    # grad the sampling is recomputed in the backward pass (checkpointing), so memory does not grow with D.
     chunk = max(1, _COST_CHUNK_ELEMENTS // max(1, B * N * K * C * h * w))
     checkpointed = torch.is_grad_enabled() and (features.requires_grad or feats_nb.requires_grad)
-    parts = []
+    depths = depths.to(dt)
+    costs, counts, seen_any = [], [], None
     for d0 in range(0, D, chunk):
-        g = grid[:, d0 : d0 + chunk]
+        z_d = depths[d0 : d0 + chunk]
+        d = z_d.numel()
+        # p_j = z R r + t in the neighbour's camera, projected with its K: [B, N, K, d, P, 3]
+        p = z_d.view(1, 1, 1, d, 1, 1) * Rr.unsqueeze(3) + t[:, :, :, None, None, :]
+        pix = torch.einsum("bnkij,bnkdpj->bnkdpi", K_nb, p)
+        z = pix[..., 2]
+        u = pix[..., 0] / z.clamp_min(1e-6)
+        v = pix[..., 1] / z.clamp_min(1e-6)
+        inside = (z > 1e-3) & (u >= 0) & (u <= w) & (v >= 0) & (v <= h)
+        grid = torch.stack([2.0 * u / w - 1.0, 2.0 * v / h - 1.0], dim=-1)  # align_corners=False
+        grid = torch.where(inside.unsqueeze(-1), grid, torch.full_like(grid, -2.0))  # outside -> zeros
+        grid = grid.reshape(B * N * K, d, h, w, 2)
         if checkpointed:
-            parts.append(checkpoint(_correlate, feats_nb, features, g, use_reentrant=False))
+            corr = checkpoint(_correlate, feats_nb, features, grid, use_reentrant=False)
         else:
-            parts.append(_correlate(feats_nb, features, g))
-    cost = torch.cat(parts, dim=3)  # [B, N, K, D, h, w]
-    valid = inside.view(B, N, K, D, h, w).to(dt)
-    count = valid.sum(2)
-    cost = (cost * valid).sum(2) / count.clamp_min(1.0)
-    seen = valid.amax(3).mean(2, keepdim=True)  # [B, N, 1, h, w]
+            corr = _correlate(feats_nb, features, grid)  # [B, N, K, d, h, w]
+        valid = inside.view(B, N, K, d, h, w).to(dt)
+        costs.append((corr * valid).sum(2))
+        counts.append(valid.sum(2))
+        any_d = valid.amax(3)  # [B, N, K, h, w]
+        seen_any = any_d if seen_any is None else torch.maximum(seen_any, any_d)
+    cost = torch.cat(costs, dim=2) / torch.cat(counts, dim=2).clamp_min(1.0)  # [B, N, D, h, w]
+    seen = seen_any.mean(2, keepdim=True)  # [B, N, 1, h, w]
     return cost, seen
 
 
