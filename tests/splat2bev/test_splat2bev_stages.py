@@ -166,3 +166,35 @@ def test_ablation_switches_are_plain_config_keys():
                 images=batch.images,
             )
         )
+
+
+def test_after_stage_reports_reconstruction_after_pretraining_and_saves_pictures(model, tmp_path):
+    from PIL import Image
+
+    batch = small_batch(grid=GRID)
+    metrics = model.view_transform.after_stage("pretrain", model, [batch, batch], tmp_path)
+    assert set(metrics) == {"recon/psnr", "recon/abs_rel", "recon/delta1", "recon/views"}
+    assert metrics["recon/views"] == 4 and 0 < metrics["recon/psnr"] < 60 and metrics["recon/abs_rel"] > 0
+    for name in ("reconstruction.png", "bev.png"):
+        with Image.open(tmp_path / "pretrain" / name) as img:
+            assert img.size[0] > 200 and img.size[1] > 100
+    assert model.view_transform.after_stage("head", model, [batch], None) == {}
+    assert model.view_transform.after_stage("joint", model, [], tmp_path) == {}
+
+
+def test_pca_rgb_puts_the_strongest_pattern_first():
+    from bevkit.transforms.splat2bev.pictures import pca_rgb
+
+    gen = torch.Generator().manual_seed(0)
+    strong = torch.randn(20, 30, generator=gen)
+    weak = torch.randn(20, 30, generator=gen)
+    dirs = torch.linalg.qr(torch.randn(8, 2, generator=gen))[0]  # two orthonormal feature directions
+    feats = 5.0 * strong[None] * dirs[:, 0, None, None] + 1.0 * weak[None] * dirs[:, 1, None, None]
+    rgb = pca_rgb(feats)
+    assert rgb.shape == (20, 30, 3) and rgb.min() >= 0 and rgb.max() <= 1
+    corr = torch.corrcoef(
+        torch.stack([rgb[..., 0].flatten(), strong.flatten(), rgb[..., 1].flatten(), weak.flatten()])
+    )
+    assert abs(corr[0, 1]) > 0.95 and abs(corr[2, 3]) > 0.95
+    masked = pca_rgb(feats, mask=torch.zeros(20, 30, dtype=torch.bool))
+    assert masked.abs().sum() == 0
