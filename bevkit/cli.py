@@ -39,6 +39,11 @@ def _cmd_train(args) -> int:
             if metrics:
                 ious = ", ".join(f"{task} IoU@0.5 {100 * m['iou@0.5']:.1f}" for task, m in metrics.items())
                 print(f"  after stage {stage}: {ious}")
+            if result.reports.get(stage):
+                shown = ", ".join(f"{k} {v:.3g}" for k, v in result.reports[stage].items())
+                print(f"  report after {stage}: {shown}")
+        for key, value in result.notes.items():
+            print(f"  note: {key}: {value}")
         for stage, path in result.checkpoints.items():
             print(f"  checkpoint {stage}: {path}")
     return 0

@@ -52,7 +52,9 @@ class DataConfig:
     train_split: str = "train"
     val_split: str = "val"
     augment: bool = True  # training split only; evaluation never augments
-    depth_source: str | None = None  # None, "exact", "lidar" or "dir:<path>"
+    # None: what the transform asks for (exact on the synthetic world, lidar on nuScenes) or nothing;
+    # "none", "exact", "lidar" or "dir:<path>" to choose.
+    depth_source: str | None = None
     cache_dir: str | None = None
     num_workers: int = 2
     batch_size: int = 2

@@ -624,6 +624,8 @@ def evaluate_checkpoint(
         "peak_memory_mb": memory.get("peak_memory_mb"),
         "memory": memory,
         "device": device_name(device),
+        # What the transform says a reader must know about the run (e.g. distillation OFF).
+        "transform_notes": {str(k): str(v) for k, v in model.view_transform.run_notes().items()},
         "protocol": {"settings": protocol.as_dict(), "key": protocol.key()},
         "config": {
             "settings": config,

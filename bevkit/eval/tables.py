@@ -430,6 +430,13 @@ def _setup_notes(sources: list[RowSource]) -> list[str]:
         if len({json.dumps(v, default=str) for v in by_row.values()}) > 1:
             listed = ", ".join(f"{label}: {v}" for label, v in by_row.items())
             out.append(f"rows differ in {'.'.join(key)} ({listed})")
+    # What each transform says a reader must know about its run (e.g. Splat2BEV's distillation).
+    for src in sources:
+        for r in src.results:
+            for key, value in (r.get("transform_notes") or {}).items():
+                line = f"{src.label}: {key}: {value}"
+                if line not in out:
+                    out.append(line)
     return out
 
 

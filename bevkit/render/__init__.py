@@ -6,7 +6,7 @@ runs on CPU and CUDA, and gsplat is used on CUDA when installed. See ``docs/rast
 
 from .api import BACKENDS, RenderOutput, rasterize_gaussians, rasterize_gaussians_batched, select_backend
 from .cameras import OrthoCamera, PinholeCamera
-from .projection import Projection, project_gaussians, quat_scale_to_covariance
+from .projection import Projection, project_gaussians, quat_scale_to_covariance, quaternion_to_rotation
 from .rasterize_torch import rasterize_sorted
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "RenderOutput",
     "project_gaussians",
     "quat_scale_to_covariance",
+    "quaternion_to_rotation",
     "rasterize_gaussians",
     "rasterize_gaussians_batched",
     "rasterize_sorted",

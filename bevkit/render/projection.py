@@ -19,6 +19,7 @@ from .cameras import OrthoCamera, PinholeCamera
 
 __all__ = [
     "Projection",
+    "quaternion_to_rotation",
     "quat_scale_to_covariance",
     "project_gaussians",
     "EPS2D",
@@ -52,15 +53,15 @@ class Projection:
     visible: torch.Tensor
 
 
-def quat_scale_to_covariance(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
-    """``Sigma = R S S R^T`` from quaternions ``[N, 4]`` ``(w, x, y, z)`` and scales ``[N, 3]``.
+def quaternion_to_rotation(quats: torch.Tensor) -> torch.Tensor:
+    """``[..., 4]`` quaternions ``(w, x, y, z)`` -> ``[..., 3, 3]`` rotation matrices.
 
     Quaternions are normalised first (a zero quaternion gives the identity rotation, as
-    in gsplat). Returns ``[N, 3, 3]`` in the frame the quaternions rotate into.
+    in gsplat).
     """
     q = F.normalize(quats, p=2, dim=-1)
     w, x, y, z = q.unbind(-1)
-    R = torch.stack(
+    return torch.stack(
         [
             1 - 2 * (y * y + z * z),
             2 * (x * y - w * z),
@@ -73,8 +74,15 @@ def quat_scale_to_covariance(quats: torch.Tensor, scales: torch.Tensor) -> torch
             1 - 2 * (x * x + y * y),
         ],
         dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
-    M = R * scales.unsqueeze(-2)
+    ).unflatten(-1, (3, 3))
+
+
+def quat_scale_to_covariance(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """``Sigma = R S S R^T`` from quaternions ``[N, 4]`` ``(w, x, y, z)`` and scales ``[N, 3]``.
+
+    Returns ``[N, 3, 3]`` in the frame the quaternions rotate into.
+    """
+    M = quaternion_to_rotation(quats) * scales.unsqueeze(-2)
     return M @ M.transpose(-1, -2)
 
 

@@ -22,6 +22,7 @@ from bevkit.config import RunConfig, config_fingerprint, config_to_dict
 from bevkit.data.batch import Batch, collate_samples
 from bevkit.eval.metrics import BEVIoU
 from bevkit.losses.bev import bev_loss
+from bevkit.transforms.base import ViewTransform
 
 from .checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .distributed import DistInfo, ShardedEpochSampler, cleanup_distributed, init_distributed
@@ -42,6 +43,8 @@ class TrainResult:
     metrics: dict[str, dict] = field(default_factory=dict)  # stage -> last validation metrics
     checkpoints: dict[str, str] = field(default_factory=dict)  # stage -> checkpoint path
     seconds: float = 0.0
+    reports: dict[str, dict] = field(default_factory=dict)  # stage -> the transform's after_stage metrics
+    notes: dict[str, str] = field(default_factory=dict)  # the transform's run_notes()
 
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:
@@ -66,6 +69,24 @@ def resolve_data_root(cfg: RunConfig, *, progress: bool = True) -> tuple[str, st
     return str(root), cfg.data.version or SYNTHETIC_VERSION
 
 
+def resolve_depth_source(cfg: RunConfig, version: str) -> str | None:
+    """The reference depth a run loads: ``data.depth_source``, or the data's best when it is unset.
+
+    Unset (``None``) means: none, unless the transform sets ``wants_reference_depth``; then
+    ``"exact"`` on bevkit's synthetic world (rendered depth) and ``"lidar"`` elsewhere (nuScenes).
+    ``"none"`` turns reference depth off even for such a transform.
+    """
+    source = cfg.data.depth_source
+    if source is not None:
+        return None if source == "none" else source
+    from bevkit.data.synthetic import SYNTHETIC_VERSION
+    from bevkit.transforms.registry import get_transform_class
+
+    if not getattr(get_transform_class(cfg.transform_name), "wants_reference_depth", False):
+        return None
+    return "exact" if version == SYNTHETIC_VERSION else "lidar"
+
+
 def build_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version: str):
     from bevkit.data import NuScenesBEVDataset
 
@@ -77,7 +98,7 @@ def build_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version
         grid=cfg.data.grid,
         tasks=cfg.tasks,
         augment=train and cfg.data.augment,
-        depth_source=cfg.data.depth_source,
+        depth_source=resolve_depth_source(cfg, version),
         cache_dir=cfg.data.cache_dir,
         max_samples=cfg.data.max_train_samples if train else cfg.data.max_val_samples,
     )
@@ -182,14 +203,22 @@ class Trainer:
         self.val_set = build_dataset(cfg, cfg.data.val_split, train=False, root=root, version=version)
         self.model = build_model(cfg).to(self.device)
         self.stages = resolve_stages(self.model.view_transform.stages(), cfg.train)
+        self.notes = {str(k): str(v) for k, v in self.model.view_transform.run_notes().items()}
+        if self.dist.is_main:
+            _atomic_write_text(self.run_dir / "notes.json", json.dumps(self.notes, indent=2))
+            for key, value in self.notes.items():
+                self.log(f"bevkit: {cfg.transform_name} {key}: {value}")
         self.use_amp = cfg.train.amp == "auto" and self.device.type == "cuda"
         bf16 = self.use_amp and torch.cuda.is_bf16_supported()
         self.amp_dtype = torch.bfloat16 if bf16 else torch.float16
         self.metric_logger = MetricLogger(self.run_dir, self.dist.is_main, cfg.train.tensorboard)
 
-    def _loader(self, dataset, *, shuffle: bool, epoch: int, start: int, seed_offset: int = 0):
+    def _loader(self, dataset, *, shuffle: bool, epoch: int, start: int, seed_offset: int = 0,
+                whole: bool = False):
+        # whole: every sample on this rank (the main rank's end-of-stage report), not its shard.
+        rank, world_size = (0, 1) if whole else (self.dist.rank, self.dist.world_size)
         sampler = ShardedEpochSampler(len(dataset), shuffle=shuffle, seed=self.cfg.train.seed + seed_offset,
-                                      rank=self.dist.rank, world_size=self.dist.world_size)
+                                      rank=rank, world_size=world_size)
         sampler.set_epoch(epoch, start)
         # A private generator: worker seeds follow (seed, epoch), and the global RNG is left untouched.
         generator = torch.Generator().manual_seed(self.cfg.train.seed * 7919 + epoch + seed_offset)
@@ -221,7 +250,14 @@ class Trainer:
                 ckpt = None  # the next stage builds a fresh optimiser
             self.log(f"bevkit: resuming from {resume} (stage {names[min(start_stage, len(names) - 1)]}, "
                      f"epoch {start_epoch}, step {step})")
-        result = TrainResult(run_dir=self.run_dir, stages=[s.name for s in self.stages], steps=step)
+        result = TrainResult(run_dir=self.run_dir, stages=[s.name for s in self.stages], steps=step,
+                             notes=dict(self.notes))
+        for earlier in self.stages[:start_stage]:  # finished before this (resumed) run
+            path = self.run_dir / "checkpoints" / f"stage-{earlier.name}.pt"
+            if path.is_file():
+                result.checkpoints[earlier.name] = str(path)
+                result.metrics[earlier.name] = torch.load(path, map_location="cpu", weights_only=True).get(
+                    "metrics", {})
         try:
             for si in range(start_stage, len(self.stages)):
                 stage = self.stages[si]
@@ -279,8 +315,13 @@ class Trainer:
                 self.log(f"bevkit: interrupted; checkpoint saved to {path}. Run the same command to resume.")
                 raise
             finished = epoch + 1 == stage.epochs
-            if (epoch + 1) % cfg.train.val_every == 0 or finished:
+            # A stage that does not train on L_BEV (Splat2BEV's pretrain) leaves the heads as they
+            # were, so its IoU would say nothing; its after_stage report is what counts.
+            trains_heads = "bev" in stage.objective.split("+")
+            if trains_heads and ((epoch + 1) % cfg.train.val_every == 0 or finished):
                 last_metrics = self.validate(stage.name, epoch, step)
+            if finished:
+                result.reports[stage.name] = self.after_stage(stage.name, epoch, step)
             path = self._save(stage, si, epoch + 1, 0, step, optimizer, scheduler, scaler,
                               finished=finished, metrics=last_metrics)
             if finished and self.dist.is_main:
@@ -388,6 +429,31 @@ class Trainer:
         apply_frozen_modes(self.model)
         return values
 
+    def after_stage(self, stage_name: str, epoch: int, step: int) -> dict[str, float]:
+        """The transform's end-of-stage report on the whole validation split (main rank only).
+
+        Its metrics are logged like validation metrics; its pictures go to ``<run_dir>/pictures``.
+        """
+        transform = self.model.view_transform
+        if not self.dist.is_main or type(transform).after_stage is ViewTransform.after_stage:
+            return {}
+        loader = self._loader(self.val_set, shuffle=False, epoch=0, start=0, whole=True)
+        pictures = self.run_dir / "pictures"
+        try:
+            batches = (b.to(self.device) for b in loader)
+            values = transform.after_stage(stage_name, self.model, batches, pictures)
+        finally:
+            self.model.train()
+            apply_frozen_modes(self.model)
+        values = {str(k): float(v) for k, v in (values or {}).items()}
+        if values:
+            self.metric_logger.log(stage_name, epoch, step, "val", values)
+            shown = ", ".join(f"{k} {v:.3g}" for k, v in values.items())
+            self.log(f"bevkit: {self.cfg.transform_name} after {stage_name}: {shown}")
+        if pictures.is_dir():
+            self.log(f"bevkit: pictures after {stage_name} in {pictures}")
+        return values
+
     def _save(self, stage, si, epoch, batch_in_epoch, step, optimizer, scheduler, scaler, *, finished,
               metrics, rng=None, buffers=None) -> Path:
         path = self.run_dir / "checkpoints" / "last.pt"
@@ -427,6 +493,12 @@ def _index_targets(t, keep):
 
 def _plain(metrics: dict) -> dict:
     return json.loads(json.dumps(metrics, default=float))
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def _atomic_copy(src: Path, dst: Path) -> None:

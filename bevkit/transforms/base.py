@@ -163,6 +163,13 @@ class ViewTransform(nn.Module):
         paper_url: where the method is described.
         Config: the hyper-parameter dataclass.
         needs_images: ``True`` if :attr:`TransformInputs.images` must be filled.
+        wants_reference_depth: ``True`` if training uses :attr:`TransformInputs.depth`; with
+            ``data.depth_source`` unset the trainer then loads the data's reference depth
+            (exact on the synthetic world, lidar on nuScenes).
+
+    Optional hooks, called by the trainer and the evaluator (the defaults do nothing):
+    :meth:`run_notes` (what a result must record about the run) and :meth:`after_stage`
+    (metrics and pictures when a training stage ends).
     """
 
     name: ClassVar[str] = ""
@@ -170,6 +177,7 @@ class ViewTransform(nn.Module):
     paper_url: ClassVar[str] = ""
     Config: ClassVar[type] = None  # type: ignore[assignment]
     needs_images: ClassVar[bool] = False
+    wants_reference_depth: ClassVar[bool] = False
 
     def __init__(self, config: Any = None, *, in_channels: int, grid: BEVGrid) -> None:
         super().__init__()
@@ -230,6 +238,29 @@ class ViewTransform(nn.Module):
             )
         if self.needs_images and inputs.images is None:
             raise ValueError(f"{type(self).__name__} needs the images: fill TransformInputs.images")
+
+    # ----------------------------------------------------------------- reporting hooks
+    def run_notes(self) -> dict[str, str]:
+        """Facts a result must carry about this run (e.g. "distillation: OFF"); ``{}`` by default.
+
+        The trainer prints them at the start of a run and writes them to ``notes.json`` in the
+        run folder; ``bevkit eval`` stores them in the result JSON under ``"transform_notes"``.
+        """
+        return {}
+
+    def after_stage(self, stage_name: str, model: nn.Module, batches, out_dir=None) -> dict[str, float]:
+        """Metrics (and optional pictures under ``out_dir``) when a training stage ends.
+
+        Args:
+            stage_name: the stage that just finished.
+            model: the whole ``BEVModel`` holding this transform.
+            batches: an iterable of validation :class:`~bevkit.data.batch.Batch` es, read once.
+            out_dir: a folder for pictures, or None.
+
+        Returns:
+            ``{name: value}`` scalars, logged by the trainer under the stage; ``{}`` by default.
+        """
+        return {}
 
     # ----------------------------------------------------------------- display
     @classmethod

@@ -11,10 +11,10 @@ import torch
 from s2b_helpers import ring_cameras
 
 from bevkit.geometry import Cameras, project_points
+from bevkit.render import quaternion_to_rotation
 from bevkit.transforms.splat2bev.gaussians import (
     GaussianHeads,
     expected_depth,
-    quaternion_to_rotation,
     unproject_gaussian_means,
 )
 from bevkit.transforms.splat2bev.monocular import patch_features_at_pixels

@@ -101,3 +101,48 @@ def test_checkpoint_of_another_config_is_a_clear_error(tiny_world, tmp_path):
         load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", expect_transform="simplebev")
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_transform_hooks_notes_reports_and_reference_depth(tiny_world, tmp_path, monkeypatch):
+    """The trainer calls run_notes once and after_stage at the end of each stage, on the whole
+    validation split, and loads reference depth for a transform that wants it."""
+    import json
+
+    from bevkit.transforms.lss import LSSTransform
+
+    calls = []
+
+    def after_stage(self, stage_name, model, batches, out_dir=None):
+        batches = list(batches)
+        calls.append((stage_name, sum(b.batch_size for b in batches), [b.depth is not None for b in batches]))
+        return {"report/value": 1.5}
+
+    monkeypatch.setattr(LSSTransform, "wants_reference_depth", True, raising=False)
+    monkeypatch.setattr(LSSTransform, "run_notes", lambda self: {"teacher": "OFF: no weights"})
+    monkeypatch.setattr(LSSTransform, "after_stage", after_stage)
+    monkeypatch.setattr(trainer_mod.Trainer, "validate", lambda self, *a: {})
+    cfg = make_cfg(tiny_world, tmp_path / "run", "train.epochs=2")
+    logged = []
+    result = Trainer(cfg, log=logged.append).fit()
+
+    assert calls == [("train", 2, [True, True])]  # once, after the last epoch, both val samples, with depth
+    assert result.reports == {"train": {"report/value": 1.5}}
+    assert result.notes == {"teacher": "OFF: no weights"}
+    assert json.loads((tmp_path / "run" / "notes.json").read_text()) == {"teacher": "OFF: no weights"}
+    assert any("teacher: OFF: no weights" in m for m in logged)
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["name"] == "report/value"]
+    assert [(r["split"], float(r["value"])) for r in rows] == [("val", 1.5)]
+
+
+def test_reference_depth_follows_the_transform_and_the_data(tiny_world, tmp_path, monkeypatch):
+    from bevkit.train.trainer import resolve_depth_source
+    from bevkit.transforms.lss import LSSTransform
+
+    synth = "v1.0-bevkit-synth"
+    assert resolve_depth_source(make_cfg(tiny_world, tmp_path), synth) is None
+    assert resolve_depth_source(make_cfg(tiny_world, tmp_path, "data.depth_source=lidar"), synth) == "lidar"
+    monkeypatch.setattr(LSSTransform, "wants_reference_depth", True, raising=False)
+    assert resolve_depth_source(make_cfg(tiny_world, tmp_path), synth) == "exact"
+    assert resolve_depth_source(make_cfg(tiny_world, tmp_path), "v1.0-trainval") == "lidar"
+    assert resolve_depth_source(make_cfg(tiny_world, tmp_path, "data.depth_source=none"), synth) is None

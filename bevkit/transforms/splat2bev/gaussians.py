@@ -19,15 +19,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bevkit.geometry import Cameras, pixel_centers, unproject_depth
+from bevkit.render import quaternion_to_rotation
 
 __all__ = [
     "Gaussians",
     "GaussianHeads",
-    "quaternion_to_rotation",
     "unproject_gaussian_means",
     "expected_depth",
     "REFINE_BINS",
@@ -76,26 +75,6 @@ class Gaussians:
             self.depth[sl],
             self.grid_hw,
         )
-
-
-def quaternion_to_rotation(q: Tensor) -> Tensor:
-    """``[..., 4]`` quaternions ``(w, x, y, z)`` (normalised here) -> ``[..., 3, 3]`` rotation matrices."""
-    q = F.normalize(q, dim=-1)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - z * w),
-            2 * (x * z + y * w),
-            2 * (x * y + z * w),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - x * w),
-            2 * (x * z - y * w),
-            2 * (y * z + x * w),
-            1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).unflatten(-1, (3, 3))
 
 
 def unproject_gaussian_means(depth: Tensor, offsets: Tensor, cameras: Cameras) -> Tensor:

@@ -89,6 +89,7 @@ class Splat2BEVTransform(ViewTransform):
     )
     Config = Splat2BEVConfig
     needs_images = True
+    wants_reference_depth = True  # L_depth: exact depth on the synthetic world, lidar on nuScenes
 
     def __init__(self, config=None, *, in_channels: int, grid: BEVGrid) -> None:
         super().__init__(config, in_channels=in_channels, grid=grid)

@@ -1,0 +1,71 @@
+"""Splat2BEV's three stages through the real trainer on a tiny synthetic world: every stage
+checkpoints, pre-training is reported (PSNR, AbsRel) with pictures and reference depth that the
+trainer loads by itself, the run records that distillation is off, and a run interrupted in
+``head`` resumes there."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import pytest
+import torch
+from s2b_helpers import SMALL_CONFIG
+
+from bevkit.config import build_config
+from bevkit.train import trainer as trainer_mod
+from bevkit.train.trainer import Trainer
+
+
+def _cfg(world, out):
+    small = [f"transform.{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in SMALL_CONFIG.items()]
+    return build_config([
+        "transform=splat2bev", f"data.root={world}", "data.version=v1.0-bevkit-synth",
+        "data.batch_size=1", "data.num_workers=0", "data.augment=false", "data.max_train_samples=1",
+        "data.max_val_samples=1", "data.protocol.input_size=[64,96]", "model.bev_width=8",
+        "model.feature_channels=8", "data.grid.x_bounds=[-20,20]", "data.grid.y_bounds=[-20,20]",
+        "train.tensorboard=false", "train.progress=false", f"train.out_dir={out}", *small,
+    ])
+
+
+def test_three_stages_report_pretraining_and_resume_inside_a_stage(tiny_world, tmp_path, monkeypatch):
+    cfg = _cfg(tiny_world, tmp_path / "run")
+    logged: list[str] = []
+    real = trainer_mod.compute_loss
+    calls = {"n": 0}
+
+    def interrupt_in_head(model_out, batch, objective):
+        calls["n"] += 1
+        # Step 1 is pretrain's only step; step 2 the head stage's, interrupted before its update.
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        if objective == "transform":
+            # The trainer found the exact reference depth by itself (splat2bev wants it).
+            assert "recon/depth_l1" in model_out.transform.losses
+            assert float(model_out.transform.losses["recon/depth_l1"]) > 0
+        return real(model_out, batch, objective)
+
+    monkeypatch.setattr(trainer_mod, "compute_loss", interrupt_in_head)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "distillation is OFF" (no teacher weights on this machine)
+        with pytest.raises(KeyboardInterrupt):
+            Trainer(cfg, log=logged.append).fit()
+        saved = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)
+        assert (saved["stage"], saved["step"], saved["finished_stage"]) == ("head", 1, False)
+        assert (tmp_path / "run" / "checkpoints" / "stage-pretrain.pt").is_file()
+
+        monkeypatch.setattr(trainer_mod, "compute_loss", real)
+        result = Trainer(cfg, log=logged.append).fit()
+
+    assert result.steps == 3 and sorted(result.checkpoints) == ["head", "joint", "pretrain"]
+    assert any("resuming" in m and "stage head" in m for m in logged), logged
+    assert set(result.reports) == {"head", "joint"}  # pretrain's report came in the first run
+    notes = json.loads((tmp_path / "run" / "notes.json").read_text())
+    assert notes["distillation"].startswith("OFF") and result.notes == notes
+    assert any("distillation: OFF" in m for m in logged)
+    pre = [m for m in logged if "after pretrain:" in m]
+    assert len(pre) == 1 and "recon/psnr" in pre[0] and "recon/abs_rel" in pre[0]
+    for stage in ("pretrain", "head", "joint"):
+        assert (tmp_path / "run" / "pictures" / stage / "bev.png").is_file()
+    assert (tmp_path / "run" / "pictures" / "pretrain" / "reconstruction.png").is_file()
+    assert set(result.metrics) == {"pretrain", "head", "joint"} and "vehicle" in result.metrics["joint"]
