@@ -299,6 +299,16 @@ def test_setup_differences_between_rows_are_noted():
     assert "rows differ in train.epochs (lss: 2, simplebev: 5)" in table.notes
 
 
+def test_transform_notes_are_listed_under_the_table_once_per_row():
+    a = make_result("lss")
+    b = make_result("splat2bev")
+    b["transform_notes"] = {"distillation": "OFF: no teacher weights"}
+    for task in ("vehicle", "lane"):
+        notes = build_paper_tables([a, b], tasks=[task])[0].notes
+        assert notes.count("splat2bev: distillation: OFF: no teacher weights") == 1
+        assert not any(n.startswith("lss:") for n in notes)
+
+
 def test_two_results_for_one_cell_are_an_error():
     with pytest.raises(ValueError, match="2 results for vehicle at 224x480"):
         build_paper_tables(
