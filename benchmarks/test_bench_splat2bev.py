@@ -143,7 +143,7 @@ def test_bench_splat2bev_train_step(benchmark, preset, stage_name):
         preset=preset,
         stage=stage_name,
         batch=batch.batch_size,
-        gaussians=6 * 56 * 120 * batch.batch_size,
+        gaussians_per_sample=int(out.transform.aux["gaussian_depth"][0].numel()),
         peak_rss_mb=round(_peak_rss_mb(), 1) if reset else None,
         trainable_params=sum(p.numel() for p in model.parameters() if p.requires_grad),
     )
