@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader
 from bevkit.config import RunConfig, config_fingerprint, config_to_dict
 from bevkit.data.batch import Batch, collate_samples
 from bevkit.eval.metrics import BEVIoU
+from bevkit.eval.results import write_json_atomic
 from bevkit.losses.bev import bev_loss
 from bevkit.transforms.base import ViewTransform
 
@@ -205,7 +206,7 @@ class Trainer:
         self.stages = resolve_stages(self.model.view_transform.stages(), cfg.train)
         self.notes = {str(k): str(v) for k, v in self.model.view_transform.run_notes().items()}
         if self.dist.is_main:
-            _atomic_write_text(self.run_dir / "notes.json", json.dumps(self.notes, indent=2))
+            write_json_atomic(self.run_dir / "notes.json", self.notes)
             for key, value in self.notes.items():
                 self.log(f"bevkit: {cfg.transform_name} {key}: {value}")
         self.use_amp = cfg.train.amp == "auto" and self.device.type == "cuda"
@@ -493,12 +494,6 @@ def _index_targets(t, keep):
 
 def _plain(metrics: dict) -> dict:
     return json.loads(json.dumps(metrics, default=float))
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def _atomic_copy(src: Path, dst: Path) -> None:
