@@ -88,7 +88,10 @@ _SETUP_KEYS = (
     ("data", "max_val_samples"),
 )
 _DATASET_KEYS = ("version", "split", "num_samples", "samples_hash")
-_BEST_LEGEND = "best measured value per column (highest IoU; fewest parameters, lowest latency and memory)"
+_BEST_LEGEND = (
+    "best measured value per column (highest IoU; fewest parameters, lowest latency and memory; "
+    "none where every row shows the same value)"
+)
 
 
 class ProtocolMismatchError(ValueError):
@@ -413,6 +416,8 @@ def _mark_best(columns: list[Column], rows: list[Row]) -> None:
         if len(cands) < 2:  # a best of one is no comparison
             continue
         shown = [float(_fmt_value(c.value, col.kind)) for c in cands]  # ties as the reader sees them
+        if len(set(shown)) == 1:  # every row shows the same value: nothing is best
+            continue
         target = min(shown) if col.lower_is_better else max(shown)
         for c, s in zip(cands, shown, strict=False):
             c.best = s == target

@@ -96,12 +96,12 @@ def test_compare_trains_evaluates_and_renders_every_format(setup):
         assert (r["value"] == "") if v is None else float(r["value"]) == pytest.approx(100 * v, abs=1e-4)
     params = {r["row"]: float(r["value"]) for r in rows if r["kind"] == "params" and r["table"] == "vehicle"}
     assert params == {k: pytest.approx(v["params"] / 1e6) for k, v in results.items()}
-    # The best mark sits on the extreme of every column with two values.
+    # The best mark sits on the extreme of every column with two different values.
     for col in {(r["table"], r["column_group"], r["column"]) for r in rows if r["block"] == "measured"}:
         cells = [
             r for r in rows if (r["table"], r["column_group"], r["column"]) == col and r["display"] != "-"
         ]
-        if len(cells) < 2:
+        if len(cells) < 2 or len({c["display"] for c in cells}) == 1:
             assert not any(c["best"] == "1" for c in cells)
             continue
         values = [float(c["display"]) for c in cells]

@@ -118,20 +118,29 @@ def test_cells_hold_the_results_in_percent_and_best_is_the_column_extreme():
         lower = cells[0]["kind"] != "iou"
         extreme = min(values) if lower else max(values)
         expected = {c["row"] for c, v in zip(cells, values, strict=False) if v == extreme}
+        if len(set(values)) == 1:  # all rows equal: nothing is best
+            expected = set()
         marked = {c["row"] for c in cells if c["best"] == "1"}
         assert marked == expected, (cells[0]["table"], cells[0]["column"])
         checked += 1
     assert checked == 5 + 4 + 4  # vehicle: 2 IoU + 3 cost; ped: 1 + 3; lane: 1 + 3
-    # Hand-picked: simplebev has the lower latency, lss the fewer parameters; lane ties -> both best.
+    # Hand-picked: simplebev has the lower latency, lss the fewer parameters; lane: both rows
+    # show 20.0, so neither is marked.
     assert vehicle["simplebev"].cells["latency/vehicle/224x480"].best
     assert (
         vehicle["lss"].cells["params/vehicle"].best and not vehicle["simplebev"].cells["params/vehicle"].best
     )
     lane = {r.label: r for r in tables[2].rows}
-    assert (
-        lane["lss"].cells["lane/224x480/min_vis=1"].best
-        and lane["simplebev"].cells["lane/224x480/min_vis=1"].best
-    )
+    assert not lane["lss"].cells["lane/224x480/min_vis=1"].best
+    assert not lane["simplebev"].cells["lane/224x480/min_vis=1"].best
+    # A tie of two rows at the top of three marks both.
+    third = make_result("ipm", iou={("lane", 1): 0.05})
+    lane3 = {r.label: r for r in build_paper_tables([*two_transforms(), third], tasks=["lane"])[0].rows}
+    assert [lane3[k].cells["lane/224x480/min_vis=1"].best for k in ("lss", "simplebev", "ipm")] == [
+        True,
+        True,
+        False,
+    ]
 
 
 def test_every_format_marks_the_same_cells():
