@@ -21,6 +21,22 @@ def _camera(kind, dtype):
     return PinholeCamera(torch.tensor(PINHOLE_K, dtype=dtype), pose), 96, 64, "pinhole"
 
 
+def _reference(means, quats, scales, opac, feats, cam, W, H, model, **kwargs):
+    """The brute-force render of the same scene and camera (float64 numpy)."""
+    return render_reference(
+        means.double().numpy(),
+        covariances_of(quats, scales),
+        opac.double().numpy(),
+        feats.double().numpy(),
+        model,
+        cam.intrinsics.numpy(),
+        cam.world_to_cam.numpy(),
+        W,
+        H,
+        **kwargs,
+    )
+
+
 def _compare(out, ref, tol):
     for name, got, want in (
         ("features", out.features, ref[0]),
@@ -43,18 +59,7 @@ def test_random_scene_matches_brute_force(kind, dtype, tol):
     out = rasterize_gaussians(
         means, opac, feats, cam, W, H, quats=quats, scales=scales, background=background, backend="torch"
     )
-    ref = render_reference(
-        means.numpy(),
-        covariances_of(quats, scales),
-        opac.numpy(),
-        feats.numpy(),
-        model,
-        cam.intrinsics.numpy(),
-        cam.world_to_cam.numpy(),
-        W,
-        H,
-        background=background.numpy(),
-    )
+    ref = _reference(means, quats, scales, opac, feats, cam, W, H, model, background=background.numpy())
     assert out.features.shape == (H, W, feats.shape[1]) and out.depth.shape == (H, W) == out.alpha.shape
     assert ref[3]["visible"] > 150  # the scene really renders
     _compare(out, ref, tol)
@@ -76,17 +81,7 @@ def test_early_stop_matches_brute_force(kind, budget):
     out = rasterize_gaussians(
         means, opac, feats, cam, W, H, quats=quats, scales=scales, backend="torch", pair_budget=budget
     )
-    ref = render_reference(
-        means.numpy(),
-        covariances_of(quats, scales),
-        opac.numpy(),
-        feats.numpy(),
-        model,
-        cam.intrinsics.numpy(),
-        cam.world_to_cam.numpy(),
-        W,
-        H,
-    )
+    ref = _reference(means, quats, scales, opac, feats, cam, W, H, model)
     assert ref[3]["stopped"] > 20, "the scene must make the early stop fire"
     _compare(out, ref, 1e-9)
 
@@ -111,17 +106,7 @@ def test_long_pixel_lists_keep_float32_precision():
     out = rasterize_gaussians(
         means, opac, feats, cam, grid.n_y, grid.n_x, quats=quats, scales=scales, backend="torch"
     )
-    ref = render_reference(
-        means.double().numpy(),
-        covariances_of(quats, scales),
-        opac.double().numpy(),
-        feats.double().numpy(),
-        "ortho",
-        cam.intrinsics.numpy(),
-        cam.world_to_cam.numpy(),
-        grid.n_y,
-        grid.n_x,
-    )
+    ref = _reference(means, quats, scales, opac, feats, cam, grid.n_y, grid.n_x, "ortho")
     assert ref[3]["pairs"].min() == n and ref[3]["stopped"] == 0
     assert ref[2].min() > 0.99  # T fell by 100x through the long lists
     _compare(out, ref, 1e-5)
@@ -184,16 +169,6 @@ def test_dense_scene_in_chunks_with_and_without_recompaction(monkeypatch, recomp
     out = rasterize_gaussians(
         means, opac, feats, cam, W, H, quats=quats, scales=scales, backend="torch", pair_budget=4000
     )
-    ref = render_reference(
-        means.numpy(),
-        covariances_of(quats, scales),
-        opac.numpy(),
-        feats.numpy(),
-        model,
-        cam.intrinsics.numpy(),
-        cam.world_to_cam.numpy(),
-        W,
-        H,
-    )
+    ref = _reference(means, quats, scales, opac, feats, cam, W, H, model)
     assert ref[3]["stopped"] > 200
     _compare(out, ref, 1e-9)
