@@ -70,6 +70,10 @@ SMALL_CONFIG = dict(
     monocular_input_scale=1.0,
     monocular_channels=8,
     unet_channels=[16, 16],
+    # The paper's layout (the CPU preset upsamples to stride 2 and adds height and colour channels).
+    gaussian_stride=4,
+    bev_height_channel=False,
+    bev_colour_channel=False,
 )
 
 

@@ -258,7 +258,8 @@ def test_plane_sweep_depth_chunks_and_checkpointing_change_nothing(monkeypatch):
     torch.testing.assert_close(grad_c, grad, rtol=0, atol=1e-12)
 
 
-def test_generator_on_resized_images_keeps_means_on_the_original_cameras():
+@pytest.mark.parametrize("gaussian_stride", [4, 2])
+def test_generator_on_resized_images_keeps_means_on_the_original_cameras(gaussian_stride):
     import warnings
 
     from s2b_helpers import SMALL_CONFIG, small_batch
@@ -271,7 +272,9 @@ def test_generator_on_resized_images_keeps_means_on_the_original_cameras():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         vt = Splat2BEVTransform(
-            dict(SMALL_CONFIG, image_scale=0.5, use_backbone_features=False), in_channels=1, grid=BEVGrid()
+            dict(SMALL_CONFIG, image_scale=0.5, use_backbone_features=False, gaussian_stride=gaussian_stride),
+            in_channels=1,
+            grid=BEVGrid(),
         )
     batch = small_batch(image_hw=(64, 128), cameras=(0, 1, 5))
     inputs = TransformInputs(
@@ -283,10 +286,12 @@ def test_generator_on_resized_images_keeps_means_on_the_original_cameras():
     )
     with torch.no_grad():
         g, _ = vt.generate(inputs)
-    # 64 x 128 resized to 32 x 64, Gaussians on its 1/4 grid: 8 x 16 per camera, i.e. stride 8 of the input.
-    assert g.grid_hw == (8, 16) and g.means.shape == (1, 3 * 8 * 16, 3)
-    uv, z = batch.cameras.scaled(8).project(g.means.view(1, 3, -1, 3))
-    jj, ii = np.meshgrid(np.arange(16) + 0.5, np.arange(8) + 0.5)
+    # 64 x 128 resized to 32 x 64, Gaussians on its 1/4 grid: 8 x 16 per camera, i.e. stride 8 of the
+    # input; at gaussian_stride 2 on its 1/2 grid: 16 x 32, stride 4 of the input.
+    h, w = 32 // gaussian_stride, 64 // gaussian_stride
+    assert g.grid_hw == (h, w) and g.means.shape == (1, 3 * h * w, 3)
+    uv, z = batch.cameras.scaled(2 * gaussian_stride).project(g.means.view(1, 3, -1, 3))
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     centres = torch.tensor(np.stack([jj, ii], -1).reshape(-1, 2), dtype=torch.float32)
     assert (uv - centres).abs().max() <= 0.5 + 1e-3
     torch.testing.assert_close(z, g.depth.view(1, 3, -1), rtol=1e-4, atol=1e-4)

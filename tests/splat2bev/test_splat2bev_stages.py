@@ -25,7 +25,14 @@ def model():
     with pytest.warns(UserWarning, match="distillation is OFF"):
         m = build_bev_model(
             "splat2bev",
-            dict(SMALL_CONFIG, pretrain_lr=2e-4, head_lr=2e-4, joint_lr=3e-6, monocular_lr=2e-6),
+            dict(
+                SMALL_CONFIG,
+                pretrain_lr=2e-4,
+                head_lr=2e-4,
+                joint_lr=3e-6,
+                joint_generator_lr=None,
+                monocular_lr=2e-6,
+            ),
             backbone="tiny",
             feature_channels=16,
             bev_width=16,
@@ -50,7 +57,7 @@ def test_registry_builds_splat2bev_and_the_stage_table():
     stages = Splat2BEVTransform(dict(SMALL_CONFIG, distill=False), in_channels=16, grid=GRID).stages()
     assert [(s.name, s.objective, s.epochs) for s in stages] == [
         ("pretrain", "transform", 1),
-        ("head", "bev", 1),
+        ("head", "bev", 2),
         ("joint", "bev", 1),
     ]
     # Without monocular weights the ViT trains at the stage's lr; with weights (or set) at 2e-6.
@@ -138,6 +145,36 @@ def test_joint_stage_trains_everything_with_the_monocular_lr(model):
     loss.backward()  # L_BEV reaches the generator through the BEV splat
     assert model.view_transform.generator.heads.feature.weight.grad.abs().sum() > 0
     assert model.view_transform.generator.heads.depth.weight.grad.abs().sum() > 0
+
+
+def test_joint_generator_lr_splits_the_generator_from_the_encoder_and_heads(model):
+    # The fixture's own stages (joint_lr only) are above; here a low generator rate, as the CPU preset has.
+    split = Splat2BEVTransform(
+        dict(
+            SMALL_CONFIG,
+            distill=False,
+            joint_lr=3e-3,
+            joint_generator_lr=2e-5,
+            monocular_lr=2e-6,
+        ),
+        in_channels=16,
+        grid=GRID,
+    )
+    joint = {s.name: s for s in split.stages()}["joint"]
+    lrs = _lr_of_each_parameter(model, configure_stage(model, joint))
+    for name, lr in lrs.items():
+        if name.startswith(MONO + "."):
+            assert lr == 2e-6, name
+        elif name.startswith(("backbone.", "view_transform.generator.")):
+            assert lr == 2e-5, name
+        else:
+            assert name.startswith(("bev_encoder.", "heads.")) and lr == 3e-3, name
+    assert {2e-6, 2e-5, 3e-3} == set(lrs.values())
+    cpu = build_config(["transform=splat2bev"]).transform
+    assert cpu.joint_generator_lr is not None and cpu.joint_generator_lr < cpu.joint_lr
+    assert build_config(["transform=splat2bev", "preset=paper"]).transform.joint_generator_lr is None
+    with pytest.raises(ValueError, match="joint_generator_lr must be > 0"):
+        Splat2BEVConfig(joint_generator_lr=0.0)
 
 
 def test_ablation_switches_are_plain_config_keys():

@@ -28,7 +28,9 @@ class Splat2BEVConfig:
         feature_dim: ``C``, channels of the feature vector ``f_j`` of every Gaussian.
         image_scale: the generator sees the images resized by this factor (0.5 on CPU: 112 x 240 for
             224 x 480 inputs); every stride below is relative to that resized image.
-        gaussian_stride: 4 = one Gaussian per pixel of the 1/4-resolution grid; 1 = full resolution.
+        gaussian_stride: 4 = one Gaussian per pixel of the 1/4-resolution grid; 2 or 1 = the U-Net
+            output upsampled to that stride. The CPU preset uses 2 on its half-size images: at 4
+            the top-down splat is rings of dots beyond ~15 m and the heads learn little from it.
         num_depth_candidates: ``D`` plane-sweep candidates, spaced linearly in inverse depth.
         near, far: z-depth range of the candidates in metres.
         initial_depth: the untrained generator's depth in metres (a prior on the depth head's bias).
@@ -66,7 +68,10 @@ class Splat2BEVConfig:
         bev_camera_height: height of the orthographic top-down camera in ego metres; Gaussians
             above it are culled.
         bev_opacity_channel, bev_height_channel, bev_colour_channel: extra BEV channels besides
-            the ``C`` features: the accumulated alpha, the alpha-blended ego height, the colour.
+            the ``C`` features: the accumulated alpha, the alpha-blended ego height, the colour
+            (the paper preset has alpha only; the CPU preset adds height and colour: pre-training
+            trains them through L_depth and L_render, while the ``C`` features learn only from
+            L_feat and so start the ``head`` stage untrained when there is no DINO teacher).
         render_backend: passed to the rasteriser (``"auto"``, ``"torch"`` or ``"gsplat"``).
 
     Stages:
@@ -76,13 +81,18 @@ class Splat2BEVConfig:
             ``monocular_weights`` are given (to keep them, as the paper does) and the stage's lr otherwise
             (a randomly initialised ViT has nothing to keep).
         head_lr: the BEV encoder and heads in the ``head`` stage.
-        joint_lr: everything but the monocular branch in ``joint`` (the paper prints 2e-6).
+        joint_lr: the BEV encoder and heads in ``joint``, and the generator too unless
+            ``joint_generator_lr`` is set (the paper prints 2e-6 for all of them).
+        joint_generator_lr: the generator (except its monocular branch) and the shared backbone in
+            ``joint``; None = ``joint_lr``. The CPU preset keeps it low: on L_BEV alone a high rate
+            undoes the geometry that pre-training built (``docs/splat2bev.md``), while the heads,
+            after only a few ``head`` epochs, still need a high one.
     """
 
     # ------------------------------------------------------------------ generator
     feature_dim: int = 32
     image_scale: float = 0.5
-    gaussian_stride: int = 4
+    gaussian_stride: int = 2
     num_depth_candidates: int = 32
     near: float = 1.0
     far: float = 60.0
@@ -118,37 +128,45 @@ class Splat2BEVConfig:
     # ------------------------------------------------------------------ BEV projection
     bev_camera_height: float = 3.0
     bev_opacity_channel: bool = True
-    bev_height_channel: bool = False
-    bev_colour_channel: bool = False
+    bev_height_channel: bool = True
+    bev_colour_channel: bool = True
     render_backend: str = "auto"
     # ------------------------------------------------------------------ stages
     pretrain_epochs: int = 1
-    head_epochs: int = 1
+    head_epochs: int = 2
     joint_epochs: int = 1
     pretrain_lr: float = 1e-3
     monocular_lr: float | None = None
     head_lr: float = 2e-3
     joint_lr: float = 5e-4
+    joint_generator_lr: float | None = 2e-5
 
     # Per-preset overrides (``transform.`` is prefixed by bevkit.config); "cpu" restates the defaults.
     PRESETS: ClassVar[dict[str, list[str]]] = {
         "cpu": [
             "feature_dim=32",
             "image_scale=0.5",
+            "gaussian_stride=2",
+            "bev_height_channel=true",
+            "bev_colour_channel=true",
             "render_stride=8",
             "monocular_preset=tiny",
             "cost_volume_stride=8",
             "num_depth_candidates=32",
             "pretrain_epochs=1",
-            "head_epochs=1",
+            "head_epochs=2",
             "joint_epochs=1",
             "pretrain_lr=1e-3",
             "head_lr=2e-3",
             "joint_lr=5e-4",
+            "joint_generator_lr=2e-5",
         ],
         "paper": [
             "feature_dim=128",
             "image_scale=1.0",
+            "gaussian_stride=4",
+            "bev_height_channel=false",
+            "bev_colour_channel=false",
             "render_stride=4",
             "multiview_channels=128",
             "attention_blocks=6",
@@ -165,6 +183,7 @@ class Splat2BEVConfig:
             "pretrain_lr=2e-4",
             "head_lr=2e-4",
             "joint_lr=2e-6",
+            "joint_generator_lr=null",
             "monocular_lr=2e-6",
         ],
     }
@@ -232,6 +251,9 @@ class Splat2BEVConfig:
         )
         for name in ("pretrain_epochs", "head_epochs", "joint_epochs"):
             need(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("pretrain_lr", "head_lr", "joint_lr", "monocular_lr", "joint_generator_lr"):
+            lr = getattr(self, name)
+            need(lr is None or lr > 0, f"{name} must be > 0, got {lr}")
         for name in ("loss_render", "loss_depth_l1", "loss_depth_silog", "loss_feat"):
             need(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
         self.monocular_layers = [int(v) for v in self.monocular_layers]

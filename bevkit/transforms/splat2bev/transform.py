@@ -131,6 +131,8 @@ class Splat2BEVTransform(ViewTransform):
         mono_lr = (
             {} if self.monocular_lr is None else {"view_transform.generator.monocular": self.monocular_lr}
         )
+        # Longest prefix wins (Stage.lr_for), so the monocular rate overrides the generator's.
+        generator_lr = {} if c.joint_generator_lr is None else dict.fromkeys(generator, c.joint_generator_lr)
         return [
             Stage(
                 "pretrain",
@@ -149,7 +151,7 @@ class Splat2BEVTransform(ViewTransform):
             Stage(
                 "joint",
                 trainable=(*generator, "bev_encoder", "heads"),
-                lr={**mono_lr, "default": c.joint_lr},
+                lr={**generator_lr, **mono_lr, "default": c.joint_lr},
                 epochs=c.joint_epochs,
                 objective="bev",
             ),
