@@ -4,21 +4,37 @@ numba's default "workqueue" threading layer aborts the process when two Python t
 parallel kernels at once, so every parallel kernel of bevkit (the rasteriser's, LSS's
 interval pooling) runs under the one lock here, with numba's thread count set to torch's
 (the benchmarks pin 2). Importing this module does not import numba.
+
+The threading layer is numba's own "workqueue" unless the user names one
+(``NUMBA_THREADING_LAYER``) or numba already started one: its "omp" layer is a second
+OpenMP pool beside torch's, and on the 2-core dev machine a kernel called between torch ops
+ran about 1.5x slower under it (the rasteriser's backward 191 ms against 134 ms, the same
+step; docs/rasteriser.md). The lock already makes workqueue's one limit, no concurrent
+launches, harmless.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 
 import numpy as np
 import torch
 
-__all__ = ["MAX_WORKERS", "as_numpy", "kernel_call", "workers"]
+__all__ = ["MAX_WORKERS", "as_numpy", "kernel_call", "prefaulted", "workers"]
 
 # Kernels keep one gradient buffer per worker: cap the count so many-core machines stay bounded.
 MAX_WORKERS = 8
 _LOCK = threading.Lock()
+
+
+def _choose_threading_layer(numba) -> None:
+    """Prefer numba's "workqueue" layer, before any parallel kernel starts one (see the module doc)."""
+    from numba.np.ufunc import parallel
+
+    if "NUMBA_THREADING_LAYER" not in os.environ and not parallel._is_initialized:
+        numba.config.THREADING_LAYER = "workqueue"
 
 
 @contextlib.contextmanager
@@ -27,6 +43,7 @@ def kernel_call():
     import numba
 
     with _LOCK:
+        _choose_threading_layer(numba)
         numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
         yield
 
@@ -39,3 +56,15 @@ def workers() -> int:
 def as_numpy(t: torch.Tensor) -> np.ndarray:
     """A contiguous NumPy view (or copy) of a CPU tensor, detached from autograd."""
     return t.detach().contiguous().numpy()
+
+
+def prefaulted(shape, dtype, fill=0) -> np.ndarray:
+    """A new array filled with ``fill`` here, single-threaded, so its pages exist before a kernel runs.
+
+    A kernel's threads first touching fresh pages (``np.zeros`` maps them lazily) fault them in
+    concurrently, and on the dev machine's VM that cost the rasteriser's backward about 80 ms for
+    its 25 MB of gradient buffers, against about 5 ms to fill them here first.
+    """
+    out = np.empty(shape, dtype)
+    out.fill(fill)
+    return out

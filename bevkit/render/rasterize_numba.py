@@ -36,7 +36,7 @@ import math
 import numpy as np
 import torch
 
-from .numba_runtime import as_numpy, kernel_call, workers
+from .numba_runtime import as_numpy, kernel_call, prefaulted, workers
 
 try:
     import numba
@@ -47,12 +47,17 @@ except ImportError:  # pragma: no cover - exercised through bevkit.render.api's 
 __all__ = ["TILE", "numba_blend", "NumbaBlend"]
 
 TILE = 8
+# Entries of a tile's list handled at a time (gsplat's shared-memory batch): a tile stops
+# reading its list once every pixel stopped, and the per-pixel candidate lists stay small.
+CHUNK = 256
 _ALPHA_MIN = 1.0 / 255.0
 _ALPHA_MAX = 0.999
 _T_MIN = 1e-4
 # As in the torch backend: the candidate ellipse is slightly padded so float rounding never
 # drops a pixel whose exact alpha reaches 1/255; the exact test rejects the extra pixels.
 _THRESHOLD_PAD = 1e-3
+# Pixels added on either side of an exact span, so float rounding in the cut never drops one.
+_SPAN_PAD = 1e-6
 # Let LLVM reorder the channel sums and fuse multiply-adds, so the per-channel loops become
 # SIMD; no finite-math assumptions (a NaN or inf input still propagates).
 _VECTOR_MATH = {"reassoc", "contract"}
@@ -85,313 +90,295 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         return i0, i1, j0, j1
 
     @njit(cache=True)
-    def bin_tiles_kernel(means2d, conics, opac, height, width):
-        """``(offsets [n_tiles + 1], ids [pairs], levels [M])``: each tile's Gaussians, front to back."""
+    def pack_kernel(means2d, conics, opac):
+        """``[M, 7]`` float64 ``(mx, my, a, b, c, level, opacity)``: what a tile reads of each Gaussian."""
+        M = means2d.shape[0]
+        packed = np.empty((M, 7), np.float64)
+        for g in range(M):
+            packed[g, 0], packed[g, 1] = means2d[g, 0], means2d[g, 1]
+            packed[g, 2], packed[g, 3], packed[g, 4] = conics[g, 0], conics[g, 1], conics[g, 2]
+            packed[g, 5] = level_kernel(opac[g])
+            packed[g, 6] = opac[g]
+        return packed
+
+    @njit(cache=True)
+    def bin_tiles_kernel(packed, height, width):
+        """``(offsets [n_tiles + 1], ids [pairs])``: each tile's Gaussians, front to back."""
         n_tx = (width + TILE - 1) // TILE
         n_ty = (height + TILE - 1) // TILE
-        M = means2d.shape[0]
-        levels = np.empty(M, np.float64)
-        for g in range(M):
-            levels[g] = level_kernel(opac[g])
+        M = packed.shape[0]
+        boxes = np.empty((M, 4), np.int64)
         counts = np.zeros(n_tx * n_ty + 1, np.int64)
         for g in range(M):
-            i0, i1, j0, j1 = pixel_box_kernel(
-                means2d[g, 0],
-                means2d[g, 1],
-                conics[g, 0],
-                conics[g, 1],
-                conics[g, 2],
-                levels[g],
-                height,
-                width,
+            mx, my, a, b, c, level = (
+                packed[g, 0],
+                packed[g, 1],
+                packed[g, 2],
+                packed[g, 3],
+                packed[g, 4],
+                packed[g, 5],
             )
-            for ty in range(i0 // TILE, i1 // TILE + 1):
-                for tx in range(j0 // TILE, j1 // TILE + 1):
+            i0, i1, j0, j1 = pixel_box_kernel(mx, my, a, b, c, level, height, width)
+            boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = (
+                i0 // TILE,
+                i1 // TILE,
+                j0 // TILE,
+                j1 // TILE,
+            )
+            if i0 > i1:
+                boxes[g, 1] = boxes[g, 0] - 1  # no tile
+            for ty in range(boxes[g, 0], boxes[g, 1] + 1):
+                for tx in range(boxes[g, 2], boxes[g, 3] + 1):
                     counts[ty * n_tx + tx + 1] += 1
         offsets = np.cumsum(counts)
         fill = offsets[:-1].copy()
         ids = np.empty(offsets[-1], np.int64)
         for g in range(M):
-            i0, i1, j0, j1 = pixel_box_kernel(
-                means2d[g, 0],
-                means2d[g, 1],
-                conics[g, 0],
-                conics[g, 1],
-                conics[g, 2],
-                levels[g],
-                height,
-                width,
-            )
-            for ty in range(i0 // TILE, i1 // TILE + 1):
-                for tx in range(j0 // TILE, j1 // TILE + 1):
+            for ty in range(boxes[g, 0], boxes[g, 1] + 1):
+                for tx in range(boxes[g, 2], boxes[g, 3] + 1):
                     t = ty * n_tx + tx
                     ids[fill[t]] = g
                     fill[t] += 1
-        return offsets, ids, levels
+        return offsets, ids
 
     @njit(cache=True)
-    def gather_tile_kernel(start, stop, ids, means2d, conics, levels, geo):
-        """Fill ``geo[:, :n]`` with the tile's Gaussians' float64 ``(mx, my, a, b, c, level)``, front to back.
+    def chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, geo, cand, n_cand):
+        """Copy entries ``k0:k1`` of a tile's list into ``geo [7, CHUNK]``; list per pixel those it may blend.
 
-        As gsplat loads a tile's Gaussians into shared memory: every pixel of the tile then
-        scans contiguous memory instead of gathering from all Gaussians.
+        ``cand[pix, :n_cand[pix]]`` are the chunk-local entries whose padded ellipse holds the
+        pixel centre, front to back; the row of pixel ``(y0 + r, x0 + jj)`` is ``pix = r * TILE
+        + jj``. Each entry's ellipse is cut into one exact column span per tile row, so a pixel
+        never looks at a Gaussian that cannot reach it (most of a tile's list, in BEV scenes).
         """
-        n = stop - start
-        for k in range(n):
-            g = ids[start + k]
-            geo[0, k], geo[1, k] = means2d[g, 0], means2d[g, 1]
-            geo[2, k], geo[3, k], geo[4, k] = conics[g, 0], conics[g, 1], conics[g, 2]
-            geo[5, k] = levels[g]
+        n_cand[:] = 0
+        for n in range(k1 - k0):
+            g = ids[k0 + n]
+            for q in range(7):
+                geo[q, n] = packed[g, q]
+            mx, my, a, b, c, level = geo[0, n], geo[1, n], geo[2, n], geo[3, n], geo[4, n], geo[5, n]
+            if level < 0.0:
+                continue
+            det = max(a * c - b * b, 1e-300)
+            ey = math.sqrt(2.0 * level * a / det) + _SPAN_PAD
+            r0 = max(int(math.ceil(my - ey - 0.5 - y0)), 0)
+            r1 = min(int(math.floor(my + ey - 0.5 - y0)), rows - 1)
+            inv_a = 1.0 / a
+            for r in range(r0, r1 + 1):
+                dy = my - (y0 + r + 0.5)
+                # 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= level, solved for dx = mx - px.
+                disc = 2.0 * a * level - det * dy * dy
+                if disc < 0.0:
+                    continue
+                centre = mx + b * dy * inv_a - x0 - 0.5
+                half = math.sqrt(disc) * inv_a + _SPAN_PAD
+                j0 = max(int(math.ceil(centre - half)), 0)
+                j1 = min(int(math.floor(centre + half)), cols - 1)
+                for jj in range(j0, j1 + 1):
+                    pix = r * TILE + jj
+                    cand[pix, n_cand[pix]] = n
+                    n_cand[pix] += 1
 
     @njit(cache=True)
-    def longest_tile_kernel(offsets):
-        longest = 0
-        for t in range(offsets.shape[0] - 1):
-            longest = max(longest, offsets[t + 1] - offsets[t])
-        return longest
+    def n_tiles_x(width):
+        return (width + TILE - 1) // TILE
+
+    @njit(cache=True)
+    def sigma_kernel(geo, n, px, py):
+        """``(sigma, dx, dy)`` of chunk entry ``n`` at pixel centre ``(px, py)``; the forward and
+        the backward share it, so both take the same 1/255 decisions bit for bit."""
+        dx = geo[0, n] - px
+        dy = geo[1, n] - py
+        return 0.5 * (geo[2, n] * dx * dx + geo[4, n] * dy * dy) + geo[3, n] * dx * dy, dx, dy
 
     @njit(cache=True, fastmath=_VECTOR_MATH)
-    def tile_sigmas_kernel(geo, px, py, n, sigma):
-        """``sigma[:n]`` of pixel centre ``(px, py)`` against the tile's first ``n`` Gaussians (SIMD)."""
-        mx, my, a, b, c = geo[0], geo[1], geo[2], geo[3], geo[4]
-        for k in range(n):
-            dx = mx[k] - px
-            dy = my[k] - py
-            sigma[k] = 0.5 * (a[k] * dx * dx + c[k] * dy * dy) + b[k] * dx * dy
-
-    @njit(cache=True, fastmath=_VECTOR_MATH)
-    def forward_tile_kernel(
-        t,
-        n_tx,
-        means2d,
-        conics,
-        opac,
-        feats,
-        height,
-        width,
-        offsets,
-        ids,
-        levels,
-        out,
-        t_final,
-        n_walked,
-        geo,
-        sigma,
-    ):
+    def forward_tile_kernel(t, packed, feats, offsets, ids, out, t_final, n_walked, scratch):
+        """Blend tile ``t`` front to back, chunk by chunk, until every pixel stopped (gsplat's forward)."""
+        geo, cand, n_cand, acc, trans, done = scratch
+        height, width = t_final.shape
         C = feats.shape[1]
-        acc = np.empty(C, feats.dtype)
-        # Scalars in the features' dtype, so the channel loops stay in float32 and vectorise.
-        cast = np.empty(1, feats.dtype)
-        ty, tx = t // n_tx, t % n_tx
+        cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype: the channel loops stay SIMD
+        y0, x0 = (t // n_tiles_x(width)) * TILE, (t % n_tiles_x(width)) * TILE
+        rows, cols = min(height - y0, TILE), min(width - x0, TILE)
         start, stop = offsets[t], offsets[t + 1]
-        gather_tile_kernel(start, stop, ids, means2d, conics, levels, geo)
-        level = geo[5]
-        for i in range(ty * TILE, min(height, ty * TILE + TILE)):
-            for j in range(tx * TILE, min(width, tx * TILE + TILE)):
-                p = i * width + j
-                tile_sigmas_kernel(geo, j + 0.5, i + 0.5, stop - start, sigma)
-                acc[:] = 0.0
-                T = 1.0
-                walked = 0
-                for k in range(stop - start):
-                    if sigma[k] > level[k]:  # alpha < 1/255 for sure: skip the exp (most of the list)
+        acc[:] = 0.0
+        trans[:] = 1.0
+        done[:] = False
+        live = rows * cols
+        for r in range(rows):
+            for jj in range(cols):
+                n_walked[y0 + r, x0 + jj] = 0
+        for k0 in range(start, stop, CHUNK):
+            k1 = min(k0 + CHUNK, stop)
+            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, geo, cand, n_cand)
+            for r in range(rows):
+                for jj in range(cols):
+                    pix = r * TILE + jj
+                    if done[pix]:
                         continue
-                    g = ids[start + k]
-                    alpha = min(_ALPHA_MAX, opac[g] * math.exp(-sigma[k]))
-                    if alpha < _ALPHA_MIN:
-                        continue
-                    next_t = T * (1.0 - alpha)
-                    if next_t <= _T_MIN:
-                        break
-                    cast[0] = alpha * T
-                    w = cast[0]
-                    f = feats[g]
-                    for ch in range(C):
-                        acc[ch] += w * f[ch]
-                    T = next_t
-                    walked = k + 1
-                for ch in range(C):
-                    out[p, ch] = acc[ch]
-                t_final[p] = T
-                n_walked[p] = walked  # within the tile's list
+                    px, py = x0 + jj + 0.5, y0 + r + 0.5
+                    T = trans[pix]
+                    for m in range(n_cand[pix]):
+                        n = cand[pix, m]
+                        sig, _, _ = sigma_kernel(geo, n, px, py)
+                        alpha = min(_ALPHA_MAX, geo[6, n] * math.exp(-sig))
+                        if alpha < _ALPHA_MIN:
+                            continue
+                        next_t = T * (1.0 - alpha)
+                        if next_t <= _T_MIN:
+                            done[pix] = True
+                            live -= 1
+                            break
+                        cast[0] = alpha * T
+                        w = cast[0]
+                        f, a = feats[ids[k0 + n]], acc[pix]
+                        for ch in range(C):
+                            a[ch] += w * f[ch]
+                        T = next_t
+                        n_walked[y0 + r, x0 + jj] = k0 + n - start + 1  # within the tile's list
+                    trans[pix] = T
+            if live == 0:
+                break
+        for r in range(rows):
+            for jj in range(cols):
+                pix = r * TILE + jj
+                t_final[y0 + r, x0 + jj] = trans[pix]
+                out[y0 + r, x0 + jj] = acc[pix]
 
     @njit(parallel=True, cache=True)
-    def forward_kernel(
-        means2d, conics, opac, feats, height, width, offsets, ids, levels, out, t_final, n_walked, workers
-    ):
-        n_tx = (width + TILE - 1) // TILE
+    def forward_kernel(packed, feats, offsets, ids, out, t_final, n_walked, workers):
+        """Tiles dealt round-robin to ``workers``, each with its own scratch (allocated once)."""
         n_tiles = offsets.shape[0] - 1
-        longest = longest_tile_kernel(offsets)
+        C = feats.shape[1]
         for w in prange(workers):
-            # Scratch per worker, reused by its tiles (per-tile allocations page-faulted).
-            geo = np.empty((6, longest), np.float64)
-            sigma = np.empty(longest, np.float64)
+            scratch = (
+                np.empty((7, CHUNK), np.float64),
+                np.empty((TILE * TILE, CHUNK), np.int32),
+                np.empty(TILE * TILE, np.int64),
+                np.empty((TILE * TILE, C), feats.dtype),
+                np.empty(TILE * TILE, np.float64),
+                np.empty(TILE * TILE, np.bool_),
+            )
             for t in range(w, n_tiles, workers):
-                forward_tile_kernel(
-                    t,
-                    n_tx,
-                    means2d,
-                    conics,
-                    opac,
-                    feats,
-                    height,
-                    width,
-                    offsets,
-                    ids,
-                    levels,
-                    out,
-                    t_final,
-                    n_walked,
-                    geo,
-                    sigma,
-                )
+                forward_tile_kernel(t, packed, feats, offsets, ids, out, t_final, n_walked, scratch)
 
     @njit(cache=True, fastmath=_VECTOR_MATH)
-    def backward_tile_kernel(
-        t,
-        n_tx,
-        means2d,
-        conics,
-        opac,
-        feats,
-        height,
-        width,
-        offsets,
-        ids,
-        levels,
-        t_final,
-        n_walked,
-        grad_out,
-        g_means2d,
-        g_conics,
-        g_opac,
-        g_feats,
-        geo,
-        sigma,
-        local_feats,
-        local_geo,
-    ):
+    def backward_tile_kernel(t, packed, feats, offsets, ids, t_final, n_walked, grad_out, grads, scratch):
+        """Tile ``t`` back to front, chunk by chunk, from the furthest pixel's stop (gsplat's backward).
+
+        Each pixel recovers ``T`` in front of a Gaussian by dividing by ``1 - alpha``, starting
+        from its stored final value, and keeps one running sum of what lies behind. A chunk's
+        gradients gather in a contiguous block and go to the worker's buffers once.
+        """
+        geo, cand, n_cand, trans, behind, local_feats, local_geo, touched = scratch
+        g_geo, g_feats = grads
+        height, width = t_final.shape
         C = feats.shape[1]
         cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype (see the forward)
-        ty, tx = t // n_tx, t % n_tx
+        y0, x0 = (t // n_tiles_x(width)) * TILE, (t % n_tiles_x(width)) * TILE
+        rows, cols = min(height - y0, TILE), min(width - x0, TILE)
         start, stop = offsets[t], offsets[t + 1]
-        gather_tile_kernel(start, stop, ids, means2d, conics, levels, geo)
-        a, b, c, level = geo[2], geo[3], geo[4], geo[5]
-        # The tile's gradients, contiguous: flushed to the shared buffers once per tile, not per pair.
-        local_feats[: stop - start] = 0.0
-        local_geo[: stop - start] = 0.0  # means2d (2), conics (3), opacity
-        for i in range(ty * TILE, min(height, ty * TILE + TILE)):
-            for j in range(tx * TILE, min(width, tx * TILE + TILE)):
-                p = i * width + j
-                walked = n_walked[p]
-                tile_sigmas_kernel(geo, j + 0.5, i + 0.5, walked, sigma)
-                # sum over the Gaussians behind of w (f . G): the one scalar the pixel's
-                # dL/dalpha needs of them (gsplat keeps their colour sum per channel instead)
-                behind = 0.0
-                T = t_final[p]
-                for k in range(walked - 1, -1, -1):
-                    if sigma[k] > level[k]:
+        furthest = 0
+        for r in range(rows):
+            for jj in range(cols):
+                trans[r * TILE + jj] = t_final[y0 + r, x0 + jj]
+                behind[r * TILE + jj] = 0.0
+                furthest = max(furthest, n_walked[y0 + r, x0 + jj])
+        # The chunk holding the furthest walk, then every earlier one (none if nothing blended).
+        for k0 in range(start + ((furthest - 1) // CHUNK) * CHUNK, start - 1, -CHUNK):
+            k1 = min(k0 + CHUNK, stop)
+            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, geo, cand, n_cand)
+            touched[:] = False
+            for r in range(rows):
+                for jj in range(cols):
+                    pix = r * TILE + jj
+                    limit = n_walked[y0 + r, x0 + jj] - (k0 - start)  # chunk entries before the stop
+                    if limit <= 0:
                         continue
-                    g = ids[start + k]
-                    dx = geo[0, k] - (j + 0.5)
-                    dy = geo[1, k] - (i + 0.5)
-                    vis = math.exp(-sigma[k])
-                    raw = opac[g] * vis
-                    alpha = min(_ALPHA_MAX, raw)
-                    if alpha < _ALPHA_MIN:
-                        continue
-                    ra = 1.0 / (1.0 - alpha)
-                    T *= ra  # the transmittance in front of this Gaussian
-                    cast[0] = alpha * T
-                    w = cast[0]
-                    go, f, gf = grad_out[p], feats[g], local_feats[k]
-                    f_dot_g = w - w  # zero in the features' dtype
+                    px, py = x0 + jj + 0.5, y0 + r + 0.5
+                    go = grad_out[y0 + r, x0 + jj]
+                    T, rest = trans[pix], behind[pix]
+                    for m in range(n_cand[pix] - 1, -1, -1):
+                        n = cand[pix, m]
+                        if n >= limit:
+                            continue
+                        sig, dx, dy = sigma_kernel(geo, n, px, py)
+                        vis = math.exp(-sig)
+                        raw = geo[6, n] * vis
+                        alpha = min(_ALPHA_MAX, raw)
+                        if alpha < _ALPHA_MIN:
+                            continue
+                        ra = 1.0 / (1.0 - alpha)
+                        T *= ra  # the transmittance in front of this Gaussian
+                        cast[0] = alpha * T
+                        w = cast[0]
+                        f, gf, gq = feats[ids[k0 + n]], local_feats[n], local_geo[n]
+                        if not touched[n]:
+                            touched[n] = True
+                            gf[:] = 0.0
+                            gq[:] = 0.0
+                        f_dot_g = w - w  # zero in the features' dtype
+                        for ch in range(C):
+                            f_dot_g += f[ch] * go[ch]
+                            gf[ch] += w * go[ch]
+                        # dL/dalpha = T (f . G) - (sum behind of w (f . G)) / (1 - alpha); the
+                        # one scalar of the Gaussians behind (gsplat keeps their colour sum instead)
+                        v_alpha = T * f_dot_g - rest * ra
+                        rest += alpha * T * f_dot_g
+                        if raw <= _ALPHA_MAX:  # gsplat: no gradient through the clamp
+                            v_sigma = -raw * v_alpha
+                            a, b, c = geo[2, n], geo[3, n], geo[4, n]
+                            gq[0] += v_sigma * (a * dx + b * dy)
+                            gq[1] += v_sigma * (b * dx + c * dy)
+                            gq[2] += 0.5 * dx * dx * v_sigma
+                            gq[3] += dx * dy * v_sigma
+                            gq[4] += 0.5 * dy * dy * v_sigma
+                            gq[5] += vis * v_alpha
+                    trans[pix], behind[pix] = T, rest
+            for n in range(k1 - k0):
+                if touched[n]:
+                    g = ids[k0 + n]
+                    dst, src = g_feats[g], local_feats[n]
                     for ch in range(C):
-                        f_dot_g += f[ch] * go[ch]
-                        gf[ch] += w * go[ch]
-                    # dL/dalpha = T (f . G) - (sum behind of w (f . G)) / (1 - alpha)
-                    v_alpha = T * f_dot_g - behind * ra
-                    behind += alpha * T * f_dot_g
-                    if raw <= _ALPHA_MAX:  # gsplat: no gradient through the clamp
-                        v_sigma = -raw * v_alpha
-                        local_geo[k, 0] += v_sigma * (a[k] * dx + b[k] * dy)
-                        local_geo[k, 1] += v_sigma * (b[k] * dx + c[k] * dy)
-                        local_geo[k, 2] += 0.5 * dx * dx * v_sigma
-                        local_geo[k, 3] += dx * dy * v_sigma
-                        local_geo[k, 4] += 0.5 * dy * dy * v_sigma
-                        local_geo[k, 5] += vis * v_alpha
-        for k in range(stop - start):
-            g = ids[start + k]
-            dst, src = g_feats[g], local_feats[k]
-            for ch in range(C):
-                dst[ch] += src[ch]
-            g_means2d[g, 0] += local_geo[k, 0]
-            g_means2d[g, 1] += local_geo[k, 1]
-            g_conics[g, 0] += local_geo[k, 2]
-            g_conics[g, 1] += local_geo[k, 3]
-            g_conics[g, 2] += local_geo[k, 4]
-            g_opac[g] += local_geo[k, 5]
+                        dst[ch] += src[ch]
+                    for q in range(6):
+                        g_geo[g, q] += local_geo[n, q]
 
     @njit(parallel=True, cache=True)
-    def backward_kernel(
-        means2d,
-        conics,
-        opac,
-        feats,
-        height,
-        width,
-        offsets,
-        ids,
-        levels,
-        t_final,
-        n_walked,
-        grad_out,
-        g_means2d,
-        g_conics,
-        g_opac,
-        g_feats,
-    ):
-        n_tx = (width + TILE - 1) // TILE
+    def backward_kernel(packed, feats, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats):
+        """Tiles round-robin over the workers, each adding into its own ``g_geo[w]``, ``g_feats[w]``."""
         n_tiles = offsets.shape[0] - 1
-        workers = g_feats.shape[0]
-        longest = longest_tile_kernel(offsets)
+        workers, C = g_feats.shape[0], feats.shape[1]
         for w in prange(workers):
-            geo = np.empty((6, longest), np.float64)
-            sigma = np.empty(longest, np.float64)
-            local_feats = np.empty((longest, feats.shape[1]), g_feats.dtype)
-            local_geo = np.empty((longest, 6), np.float64)
+            scratch = (
+                np.empty((7, CHUNK), np.float64),
+                np.empty((TILE * TILE, CHUNK), np.int32),
+                np.empty(TILE * TILE, np.int64),
+                np.empty(TILE * TILE, np.float64),
+                np.empty(TILE * TILE, np.float64),
+                np.empty((CHUNK, C), g_feats.dtype),
+                np.empty((CHUNK, 6), np.float64),
+                np.empty(CHUNK, np.bool_),
+            )
+            grads = (g_geo[w], g_feats[w])
             for t in range(w, n_tiles, workers):  # round-robin: neighbouring tiles cost alike
                 backward_tile_kernel(
-                    t,
-                    n_tx,
-                    means2d,
-                    conics,
-                    opac,
-                    feats,
-                    height,
-                    width,
-                    offsets,
-                    ids,
-                    levels,
-                    t_final,
-                    n_walked,
-                    grad_out,
-                    g_means2d[w],
-                    g_conics[w],
-                    g_opac[w],
-                    g_feats[w],
-                    geo,
-                    sigma,
-                    local_feats,
-                    local_geo,
+                    t, packed, feats, offsets, ids, t_final, n_walked, grad_out, grads, scratch
                 )
+
+    @njit(parallel=True, cache=True)
+    def sum_workers_kernel(buffers):
+        """``buffers[0] += buffers[1:]`` in place, parallel over rows: no new array to fault in."""
+        for i in prange(buffers.shape[1]):
+            for w in range(1, buffers.shape[0]):
+                for j in range(buffers.shape[2]):
+                    buffers[0, i, j] += buffers[w, i, j]
 
 
 def _compiled():
-    """The three kernels (compiled, or loaded from numba's cache, on first use)."""
+    """The kernels (compiled, or loaded from numba's cache, on first use)."""
     if numba is None:
         raise ImportError("numba is not installed")
-    return bin_tiles_kernel, forward_kernel, backward_kernel
+    return pack_kernel, bin_tiles_kernel, forward_kernel, backward_kernel, sum_workers_kernel
 
 
 class NumbaBlend(torch.autograd.Function):
@@ -399,68 +386,44 @@ class NumbaBlend(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, opac, features, height, width, splits):
-        bin_tiles, forward, _ = _compiled()
-        m, q, o, f = as_numpy(means2d), as_numpy(conics), as_numpy(opac), as_numpy(features)
-        offsets, ids, levels = bin_tiles(m, q, o, height, width)
-        n_pix, C = height * width, f.shape[1]
-        out = np.empty((n_pix, C), f.dtype)
-        t_final = np.empty(n_pix, np.float64)
-        n_walked = np.empty(n_pix, np.int64)
+        pack, bin_tiles, forward, *_ = _compiled()
+        f = as_numpy(features)
+        packed = pack(as_numpy(means2d), as_numpy(conics), as_numpy(opac))
+        offsets, ids = bin_tiles(packed, height, width)
+        out = prefaulted((height, width, f.shape[1]), f.dtype)
+        t_final = prefaulted((height, width), np.float64)
+        n_walked = prefaulted((height, width), np.int64)
         with kernel_call():
-            forward(m, q, o, f, height, width, offsets, ids, levels, out, t_final, n_walked, workers())
-        ctx.save_for_backward(means2d, conics, opac, features)
-        ctx.binned = (offsets, ids, levels, t_final, n_walked)
-        ctx.shape = (height, width, splits)
-        image = torch.from_numpy(out).view(height, width, C)
+            forward(packed, f, offsets, ids, out, t_final, n_walked, workers())
+        ctx.save_for_backward(features)
+        ctx.binned = (packed, offsets, ids, t_final, n_walked)
+        ctx.splits = splits
+        image = torch.from_numpy(out)
         return tuple(p.contiguous() for p in torch.split(image, list(splits), dim=-1))
 
     @staticmethod
     def backward(ctx, *grad_images):
-        _, _, backward = _compiled()
-        means2d, conics, opac, features = ctx.saved_tensors
-        offsets, ids, levels, t_final, n_walked = ctx.binned
-        height, width, splits = ctx.shape
+        *_, backward, sum_workers = _compiled()
+        (features,) = ctx.saved_tensors
+        packed, offsets, ids, t_final, n_walked = ctx.binned
+        height, width = t_final.shape
         grads = [
             torch.zeros(height, width, c, dtype=features.dtype) if g is None else g
-            for g, c in zip(grad_images, splits, strict=True)
+            for g, c in zip(grad_images, ctx.splits, strict=True)
         ]
-        grad_out = as_numpy(torch.cat(grads, dim=-1).reshape(height * width, -1))
+        grad_out = as_numpy(torch.cat(grads, dim=-1))
+        f = as_numpy(features)
         n_workers = workers()
-        M, C = features.shape
-        g_m = np.zeros((n_workers, M, 2), np.float64)
-        g_q = np.zeros((n_workers, M, 3), np.float64)
-        g_o = np.zeros((n_workers, M), np.float64)
-        g_f = np.zeros((n_workers, M, C), as_numpy(features).dtype)
-        m, q, o, f = as_numpy(means2d), as_numpy(conics), as_numpy(opac), as_numpy(features)
+        # Per worker: means2d (2), conics (3), opacity in float64, and the features' gradient.
+        g_geo = prefaulted((n_workers, f.shape[0], 6), np.float64)
+        g_feats = prefaulted((n_workers, *f.shape), f.dtype)
         with kernel_call():
-            backward(
-                m,
-                q,
-                o,
-                f,
-                height,
-                width,
-                offsets,
-                ids,
-                levels,
-                t_final,
-                n_walked,
-                grad_out,
-                g_m,
-                g_q,
-                g_o,
-                g_f,
-            )
-        dtype = features.dtype
-        return (
-            torch.from_numpy(g_m.sum(0)).to(dtype),
-            torch.from_numpy(g_q.sum(0)).to(dtype),
-            torch.from_numpy(g_o.sum(0)).to(dtype),
-            torch.from_numpy(g_f.sum(0)),
-            None,
-            None,
-            None,
-        )
+            backward(packed, f, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats)
+            sum_workers(g_geo)
+            sum_workers(g_feats)
+        g_geo = torch.from_numpy(g_geo[0]).to(features.dtype)
+        g_feats = torch.from_numpy(g_feats[0])
+        return g_geo[:, 0:2], g_geo[:, 2:5], g_geo[:, 5], g_feats, None, None, None
 
 
 def numba_blend(means2d, conics, opacities, features, height, width, splits=None):

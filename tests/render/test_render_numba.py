@@ -1,5 +1,8 @@
 """The compiled numba blending: equal to torch's, gsplat's gradient rules, backend choice, fallback."""
 
+import os
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -7,7 +10,8 @@ import torch
 
 import bevkit.render.numba_backend as numba_backend
 from bevkit.render import rasterize_sorted, select_backend
-from bevkit.render.rasterize_numba import TILE, numba_blend
+from bevkit.render.numba_runtime import _choose_threading_layer
+from bevkit.render.rasterize_numba import CHUNK, TILE, numba_blend
 
 DT = torch.float64
 
@@ -41,6 +45,55 @@ def test_blending_equals_the_torch_blending_across_tiles(M, opacity):
     for name, a, b in zip(("means2d", "conics", "opacities", "features"), ins, ref, strict=True):
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10, msg=name)
     assert 37 > TILE and 40 > 2 * TILE  # several tiles in both directions
+
+
+def test_tile_lists_longer_than_a_chunk_stop_in_later_chunks_or_never():
+    """Faint Gaussians piled on a 16 x 16 image: each tile's list spans several chunks; the
+    dense middle stops in a later chunk, the corners never stop."""
+    g = torch.Generator().manual_seed(5)
+    M = 3 * CHUNK
+    means2d = 8.0 + 2.5 * torch.randn(M, 2, generator=g, dtype=DT)
+    conics = torch.tensor([0.08, 0.01, 0.06], dtype=DT).repeat(M, 1)
+    opac = 0.03 + 0.05 * torch.rand(M, generator=g, dtype=DT)
+    feats = torch.randn(M, 4, generator=g, dtype=DT)
+    ins = [t.clone().requires_grad_() for t in (means2d, conics, opac, feats)]
+    ref = [t.clone().requires_grad_() for t in (means2d, conics, opac, feats)]
+    got, want = numba_blend(*ins, 16, 16), rasterize_sorted(*ref, 16, 16)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-10)
+    weights = torch.randn(16, 16, 4, generator=torch.Generator().manual_seed(2), dtype=DT)
+    (got * weights).sum().backward()
+    (want * weights).sum().backward()
+    for name, a, b in zip(("means2d", "conics", "opacities", "features"), ins, ref, strict=True):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10, msg=name)
+    # Each pixel's transmittance by hand: which pixels stop, and in which chunk.
+    py, px = torch.meshgrid(torch.arange(16, dtype=DT) + 0.5, torch.arange(16, dtype=DT) + 0.5, indexing="ij")
+    dx, dy = means2d[:, 0, None, None] - px, means2d[:, 1, None, None] - py
+    a, b, c = (conics[:, k, None, None] for k in range(3))
+    alpha = opac[:, None, None] * torch.exp(-(0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy))
+    log_t = torch.cumsum(torch.log1p(-torch.where(alpha >= 1 / 255, alpha, torch.zeros_like(alpha))), 0)
+    stopped = log_t[-1] < torch.log(torch.tensor(1e-4, dtype=DT))
+    first_stop = torch.argmax((log_t < torch.log(torch.tensor(1e-4, dtype=DT))).to(torch.int8), 0)
+    assert stopped.any() and not stopped.all()
+    assert (first_stop[stopped] >= CHUNK).any(), "some pixel must stop after its tile's first chunk"
+
+
+def test_kernels_run_on_numbas_workqueue_layer_unless_the_user_names_one(monkeypatch):
+    """numba's omp layer is a second OpenMP pool beside torch's; workqueue is chosen (fresh process)."""
+    code = (
+        "import torch, numba\n"
+        "from bevkit.render.rasterize_numba import numba_blend\n"
+        "numba_blend(torch.zeros(1, 2), torch.ones(1, 3), torch.ones(1) * 0.5, torch.ones(1, 1), 4, 4)\n"
+        "print(numba.threading_layer())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_THREADING_LAYER"}
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert run.stdout.strip() == "workqueue"
+    import numba
+
+    monkeypatch.setenv("NUMBA_THREADING_LAYER", "tbb")
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", "tbb")
+    _choose_threading_layer(numba)
+    assert numba.config.THREADING_LAYER == "tbb"  # the user's choice stands
 
 
 def test_gradcheck_with_early_stop():
