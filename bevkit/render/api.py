@@ -168,10 +168,9 @@ def _render_one(
     idx = torch.index_select(
         visible, 0, torch.sort(torch.index_select(depth_all, 0, visible), stable=True)[1]
     )
-    depth = torch.index_select(proj.depths, 0, idx)
-    stacked = torch.cat(
-        [torch.index_select(features, 0, idx), depth[:, None], torch.ones_like(depth)[:, None]], dim=1
-    )
+    # Depth and alpha are two more channels (camera z, and ones); the blend reads row idx[k] of
+    # them for the k-th Gaussian front to back.
+    stacked = torch.cat([features, proj.depths[:, None], torch.ones_like(proj.depths)[:, None]], dim=1)
     feats, depth_img, alpha_img = blend(
         torch.index_select(proj.means2d, 0, idx),
         torch.index_select(proj.conics, 0, idx),
@@ -180,6 +179,7 @@ def _render_one(
         height,
         width,
         splits=(C, 1, 1),
+        rows=idx,
     )
     alpha = alpha_img[..., 0]
     if background is not None:
@@ -297,7 +297,7 @@ def rasterize_gaussians_batched(
             means, opacities, features, cameras, width, height, background=background, **shape, **projection
         )
         return RenderOutput(features=feats, depth=depth, alpha=alpha)
-    blend = numba_blend if chosen == "numba" else functools.partial(rasterize_sorted, pair_budget=pair_budget)
+    blend = numba_blend if chosen == "numba" else functools.partial(_torch_blend, pair_budget=pair_budget)
     return _render_views_cpu(
         means,
         opacities,
@@ -310,6 +310,14 @@ def rasterize_gaussians_batched(
         blend=blend,
         **shape,
         **projection,
+    )
+
+
+def _torch_blend(means2d, conics, opacities, features, height, width, *, splits, rows, pair_budget):
+    """:func:`rasterize_sorted` on ``features[rows]`` (the numba blend reads the rows in place)."""
+    sorted_features = torch.index_select(features, 0, rows)
+    return rasterize_sorted(
+        means2d, conics, opacities, sorted_features, height, width, splits=splits, pair_budget=pair_budget
     )
 
 

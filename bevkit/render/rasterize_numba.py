@@ -50,6 +50,9 @@ TILE = 8
 # Entries of a tile's list handled at a time (gsplat's shared-memory batch): a tile stops
 # reading its list once every pixel stopped, and the per-pixel candidate lists stay small.
 CHUNK = 256
+# The forward's first chunk, doubling up to CHUNK: in opaque views most pixels stop within a
+# few Gaussians, and a full first chunk would cut spans no pixel reaches.
+FIRST_CHUNK = 32
 _ALPHA_MIN = 1.0 / 255.0
 _ALPHA_MAX = 0.999
 _T_MIN = 1e-4
@@ -142,13 +145,14 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         return offsets, ids
 
     @njit(cache=True)
-    def chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, geo, cand, n_cand):
+    def chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, row_limit, geo, cand, n_cand):
         """Copy entries ``k0:k1`` of a tile's list into ``geo [7, CHUNK]``; list per pixel those it may blend.
 
         ``cand[pix, :n_cand[pix]]`` are the chunk-local entries whose padded ellipse holds the
         pixel centre, front to back; the row of pixel ``(y0 + r, x0 + jj)`` is ``pix = r * TILE
         + jj``. Each entry's ellipse is cut into one exact column span per tile row, so a pixel
         never looks at a Gaussian that cannot reach it (most of a tile's list, in BEV scenes).
+        Row ``r`` lists only entries ``n < row_limit[r]``: rows whose pixels all stopped list none.
         """
         n_cand[:] = 0
         for n in range(k1 - k0):
@@ -164,6 +168,8 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
             r1 = min(int(math.floor(my + ey - 0.5 - y0)), rows - 1)
             inv_a = 1.0 / a
             for r in range(r0, r1 + 1):
+                if n >= row_limit[r]:
+                    continue
                 dy = my - (y0 + r + 0.5)
                 # 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= level, solved for dx = mx - px.
                 disc = 2.0 * a * level - det * dy * dy
@@ -191,9 +197,9 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         return 0.5 * (geo[2, n] * dx * dx + geo[4, n] * dy * dy) + geo[3, n] * dx * dy, dx, dy
 
     @njit(cache=True, fastmath=_VECTOR_MATH)
-    def forward_tile_kernel(t, packed, feats, offsets, ids, out, t_final, n_walked, scratch):
+    def forward_tile_kernel(t, packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, scratch):
         """Blend tile ``t`` front to back, chunk by chunk, until every pixel stopped (gsplat's forward)."""
-        geo, cand, n_cand, acc, trans, done = scratch
+        geo, cand, n_cand, row_limit, acc, trans, done = scratch
         height, width = t_final.shape
         C = feats.shape[1]
         cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype: the channel loops stay SIMD
@@ -207,9 +213,15 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         for r in range(rows):
             for jj in range(cols):
                 n_walked[y0 + r, x0 + jj] = 0
-        for k0 in range(start, stop, CHUNK):
-            k1 = min(k0 + CHUNK, stop)
-            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, geo, cand, n_cand)
+        k0, size = start, FIRST_CHUNK
+        while k0 < stop:
+            k1 = min(k0 + size, stop)
+            for r in range(rows):
+                row_limit[r] = 0
+                for jj in range(cols):
+                    if not done[r * TILE + jj]:
+                        row_limit[r] = CHUNK
+            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, row_limit, geo, cand, n_cand)
             for r in range(rows):
                 for jj in range(cols):
                     pix = r * TILE + jj
@@ -230,22 +242,24 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                             break
                         cast[0] = alpha * T
                         w = cast[0]
-                        f, a = feats[ids[k0 + n]], acc[pix]
-                        for ch in range(C):
-                            a[ch] += w * f[ch]
+                        g = feature_rows[ids[k0 + n]]
+                        for ch in range(C):  # 2D indexing: a row view would count references
+                            acc[pix, ch] += w * feats[g, ch]
                         T = next_t
                         n_walked[y0 + r, x0 + jj] = k0 + n - start + 1  # within the tile's list
                     trans[pix] = T
             if live == 0:
                 break
+            k0, size = k1, min(2 * size, CHUNK)
         for r in range(rows):
             for jj in range(cols):
                 pix = r * TILE + jj
                 t_final[y0 + r, x0 + jj] = trans[pix]
-                out[y0 + r, x0 + jj] = acc[pix]
+                for ch in range(C):
+                    out[y0 + r, x0 + jj, ch] = acc[pix, ch]
 
     @njit(parallel=True, cache=True)
-    def forward_kernel(packed, feats, offsets, ids, out, t_final, n_walked, workers):
+    def forward_kernel(packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, workers):
         """Tiles dealt round-robin to ``workers``, each with its own scratch (allocated once)."""
         n_tiles = offsets.shape[0] - 1
         C = feats.shape[1]
@@ -254,39 +268,48 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 np.empty((7, CHUNK), np.float64),
                 np.empty((TILE * TILE, CHUNK), np.int32),
                 np.empty(TILE * TILE, np.int64),
+                np.empty(TILE, np.int64),
                 np.empty((TILE * TILE, C), feats.dtype),
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.bool_),
             )
             for t in range(w, n_tiles, workers):
-                forward_tile_kernel(t, packed, feats, offsets, ids, out, t_final, n_walked, scratch)
+                forward_tile_kernel(
+                    t, packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, scratch
+                )
 
     @njit(cache=True, fastmath=_VECTOR_MATH)
-    def backward_tile_kernel(t, packed, feats, offsets, ids, t_final, n_walked, grad_out, grads, scratch):
+    def backward_tile_kernel(
+        t, packed, feats, feature_rows, offsets, ids, t_final, n_walked, grad_out, grads, scratch
+    ):
         """Tile ``t`` back to front, chunk by chunk, from the furthest pixel's stop (gsplat's backward).
 
         Each pixel recovers ``T`` in front of a Gaussian by dividing by ``1 - alpha``, starting
         from its stored final value, and keeps one running sum of what lies behind. A chunk's
         gradients gather in a contiguous block and go to the worker's buffers once.
         """
-        geo, cand, n_cand, trans, behind, local_feats, local_geo, touched = scratch
+        geo, cand, n_cand, row_limit, trans, behind, local_feats, local_geo, touched = scratch
         g_geo, g_feats = grads
         height, width = t_final.shape
         C = feats.shape[1]
         cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype (see the forward)
         y0, x0 = (t // n_tiles_x(width)) * TILE, (t % n_tiles_x(width)) * TILE
         rows, cols = min(height - y0, TILE), min(width - x0, TILE)
-        start, stop = offsets[t], offsets[t + 1]
+        start = offsets[t]
         furthest = 0
         for r in range(rows):
             for jj in range(cols):
                 trans[r * TILE + jj] = t_final[y0 + r, x0 + jj]
                 behind[r * TILE + jj] = 0.0
                 furthest = max(furthest, n_walked[y0 + r, x0 + jj])
-        # The chunk holding the furthest walk, then every earlier one (none if nothing blended).
-        for k0 in range(start + ((furthest - 1) // CHUNK) * CHUNK, start - 1, -CHUNK):
-            k1 = min(k0 + CHUNK, stop)
-            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, geo, cand, n_cand)
+        # Back to front from the furthest walk, in chunks of CHUNK (none if nothing blended).
+        for k1 in range(start + furthest, start, -CHUNK):
+            k0 = max(k1 - CHUNK, start)
+            for r in range(rows):
+                row_limit[r] = 0
+                for jj in range(cols):  # chunk entries before the row's furthest stop
+                    row_limit[r] = max(row_limit[r], n_walked[y0 + r, x0 + jj] - (k0 - start))
+            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, row_limit, geo, cand, n_cand)
             touched[:] = False
             for r in range(rows):
                 for jj in range(cols):
@@ -295,7 +318,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                     if limit <= 0:
                         continue
                     px, py = x0 + jj + 0.5, y0 + r + 0.5
-                    go = grad_out[y0 + r, x0 + jj]
+                    i, j = y0 + r, x0 + jj
                     T, rest = trans[pix], behind[pix]
                     for m in range(n_cand[pix] - 1, -1, -1):
                         n = cand[pix, m]
@@ -311,15 +334,15 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                         T *= ra  # the transmittance in front of this Gaussian
                         cast[0] = alpha * T
                         w = cast[0]
-                        f, gf, gq = feats[ids[k0 + n]], local_feats[n], local_geo[n]
+                        g = feature_rows[ids[k0 + n]]
                         if not touched[n]:
                             touched[n] = True
-                            gf[:] = 0.0
-                            gq[:] = 0.0
+                            local_feats[n, :] = 0.0
+                            local_geo[n, :] = 0.0
                         f_dot_g = w - w  # zero in the features' dtype
-                        for ch in range(C):
-                            f_dot_g += f[ch] * go[ch]
-                            gf[ch] += w * go[ch]
+                        for ch in range(C):  # 2D indexing: row views would count references
+                            f_dot_g += feats[g, ch] * grad_out[i, j, ch]
+                            local_feats[n, ch] += w * grad_out[i, j, ch]
                         # dL/dalpha = T (f . G) - (sum behind of w (f . G)) / (1 - alpha); the
                         # one scalar of the Gaussians behind (gsplat keeps their colour sum instead)
                         v_alpha = T * f_dot_g - rest * ra
@@ -327,24 +350,25 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                         if raw <= _ALPHA_MAX:  # gsplat: no gradient through the clamp
                             v_sigma = -raw * v_alpha
                             a, b, c = geo[2, n], geo[3, n], geo[4, n]
-                            gq[0] += v_sigma * (a * dx + b * dy)
-                            gq[1] += v_sigma * (b * dx + c * dy)
-                            gq[2] += 0.5 * dx * dx * v_sigma
-                            gq[3] += dx * dy * v_sigma
-                            gq[4] += 0.5 * dy * dy * v_sigma
-                            gq[5] += vis * v_alpha
+                            local_geo[n, 0] += v_sigma * (a * dx + b * dy)
+                            local_geo[n, 1] += v_sigma * (b * dx + c * dy)
+                            local_geo[n, 2] += 0.5 * dx * dx * v_sigma
+                            local_geo[n, 3] += dx * dy * v_sigma
+                            local_geo[n, 4] += 0.5 * dy * dy * v_sigma
+                            local_geo[n, 5] += vis * v_alpha
                     trans[pix], behind[pix] = T, rest
             for n in range(k1 - k0):
                 if touched[n]:
                     g = ids[k0 + n]
-                    dst, src = g_feats[g], local_feats[n]
                     for ch in range(C):
-                        dst[ch] += src[ch]
+                        g_feats[feature_rows[g], ch] += local_feats[n, ch]
                     for q in range(6):
                         g_geo[g, q] += local_geo[n, q]
 
     @njit(parallel=True, cache=True)
-    def backward_kernel(packed, feats, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats):
+    def backward_kernel(
+        packed, feats, feature_rows, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats
+    ):
         """Tiles round-robin over the workers, each adding into its own ``g_geo[w]``, ``g_feats[w]``."""
         n_tiles = offsets.shape[0] - 1
         workers, C = g_feats.shape[0], feats.shape[1]
@@ -353,6 +377,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 np.empty((7, CHUNK), np.float64),
                 np.empty((TILE * TILE, CHUNK), np.int32),
                 np.empty(TILE * TILE, np.int64),
+                np.empty(TILE, np.int64),
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.float64),
                 np.empty((CHUNK, C), g_feats.dtype),
@@ -362,7 +387,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
             grads = (g_geo[w], g_feats[w])
             for t in range(w, n_tiles, workers):  # round-robin: neighbouring tiles cost alike
                 backward_tile_kernel(
-                    t, packed, feats, offsets, ids, t_final, n_walked, grad_out, grads, scratch
+                    t, packed, feats, feature_rows, offsets, ids, t_final, n_walked, grad_out, grads, scratch
                 )
 
     @njit(parallel=True, cache=True)
@@ -385,18 +410,18 @@ class NumbaBlend(torch.autograd.Function):
     """``image [H, W, C] = sum over front-to-back pairs of alpha T features`` (see the module doc)."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opac, features, height, width, splits):
+    def forward(ctx, means2d, conics, opac, features, rows, height, width, splits):
         pack, bin_tiles, forward, *_ = _compiled()
-        f = as_numpy(features)
+        f, rows = as_numpy(features), as_numpy(rows)
         packed = pack(as_numpy(means2d), as_numpy(conics), as_numpy(opac))
         offsets, ids = bin_tiles(packed, height, width)
         out = prefaulted((height, width, f.shape[1]), f.dtype)
         t_final = prefaulted((height, width), np.float64)
         n_walked = prefaulted((height, width), np.int64)
         with kernel_call():
-            forward(packed, f, offsets, ids, out, t_final, n_walked, workers())
+            forward(packed, f, rows, offsets, ids, out, t_final, n_walked, workers())
         ctx.save_for_backward(features)
-        ctx.binned = (packed, offsets, ids, t_final, n_walked)
+        ctx.binned = (packed, rows, offsets, ids, t_final, n_walked)
         ctx.splits = splits
         image = torch.from_numpy(out)
         return tuple(p.contiguous() for p in torch.split(image, list(splits), dim=-1))
@@ -405,7 +430,7 @@ class NumbaBlend(torch.autograd.Function):
     def backward(ctx, *grad_images):
         *_, backward, sum_workers = _compiled()
         (features,) = ctx.saved_tensors
-        packed, offsets, ids, t_final, n_walked = ctx.binned
+        packed, rows, offsets, ids, t_final, n_walked = ctx.binned
         height, width = t_final.shape
         grads = [
             torch.zeros(height, width, c, dtype=features.dtype) if g is None else g
@@ -415,26 +440,29 @@ class NumbaBlend(torch.autograd.Function):
         f = as_numpy(features)
         n_workers = workers()
         # Per worker: means2d (2), conics (3), opacity in float64, and the features' gradient.
-        g_geo = prefaulted((n_workers, f.shape[0], 6), np.float64)
+        g_geo = prefaulted((n_workers, packed.shape[0], 6), np.float64)
         g_feats = prefaulted((n_workers, *f.shape), f.dtype)
         with kernel_call():
-            backward(packed, f, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats)
+            backward(packed, f, rows, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats)
             sum_workers(g_geo)
             sum_workers(g_feats)
         g_geo = torch.from_numpy(g_geo[0]).to(features.dtype)
         g_feats = torch.from_numpy(g_feats[0])
-        return g_geo[:, 0:2], g_geo[:, 2:5], g_geo[:, 5], g_feats, None, None, None
+        return g_geo[:, 0:2], g_geo[:, 2:5], g_geo[:, 5], g_feats, None, None, None, None
 
 
-def numba_blend(means2d, conics, opacities, features, height, width, splits=None):
+def numba_blend(means2d, conics, opacities, features, height, width, splits=None, rows=None):
     """:func:`bevkit.render.rasterize_torch.rasterize_sorted`'s contract, on the compiled kernels (CPU).
 
     Args:
         means2d: ``[M, 2]`` pixel ``(u, v)``, front to back.
         conics: ``[M, 3]`` ``(a, b, c)``, inverse 2D covariances (positive definite).
         opacities: ``[M]`` in ``[1/255, 1]``.
-        features: ``[M, C]`` float32 or float64.
+        features: ``[M, C]`` float32 or float64, or ``[N, C]`` with ``rows``.
         splits: optional channel counts summing to ``C``.
+        rows: optional ``[M]`` int64, the row of ``features`` of each Gaussian: the kernels
+            read the features in place instead of a sorted copy (and its gradient's scatter,
+            about 11 ms of a 40k BEV step).
 
     Returns:
         ``[H, W, C]`` (or the tuple of splits), differentiable in all four inputs.
@@ -444,11 +472,19 @@ def numba_blend(means2d, conics, opacities, features, height, width, splits=None
     if sum(split_list) != C:
         raise ValueError(f"splits {split_list} must sum to the {C} feature channels")
     dtype = features.dtype
+    M = means2d.shape[0]
+    if rows is None:
+        if features.shape[0] != M:
+            raise ValueError(f"features has {features.shape[0]} rows for {M} Gaussians; pass rows")
+        rows = torch.arange(M)
+    elif rows.shape != (M,) or (M and not 0 <= int(rows.min()) <= int(rows.max()) < features.shape[0]):
+        raise ValueError(f"rows must be [{M}] indices into the {features.shape[0]} feature rows")
     parts = NumbaBlend.apply(
         means2d.to(dtype),
         conics.to(dtype),
         opacities.to(dtype),
         features,
+        rows.to(torch.int64),
         int(height),
         int(width),
         split_list,

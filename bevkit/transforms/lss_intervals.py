@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bevkit.render.numba_runtime import as_numpy, kernel_call, workers
+from bevkit.render.numba_runtime import as_numpy, kernel_call, prefaulted, workers
 
 from .rig_cache import RigCache
 
@@ -214,7 +214,7 @@ class _IntervalPool(torch.autograd.Function):
     def forward(ctx, weights, context, intervals: PoolingIntervals):
         B, X, Y, Z = intervals.shape
         C = context.shape[1]
-        out = np.zeros((B, Z * C, X, Y), as_numpy(context).dtype)  # cells without points stay zero
+        out = prefaulted((B, Z * C, X, Y), as_numpy(context).dtype)  # cells without points stay zero
         with kernel_call():
             _forward_kernel(*_kernel_args(weights, context, intervals), out)
         ctx.save_for_backward(weights, context)
@@ -225,9 +225,9 @@ class _IntervalPool(torch.autograd.Function):
     def backward(ctx, grad_bev):
         weights, context = ctx.saved_tensors
         D, P = weights.shape
-        g_weights = np.zeros(D * P, as_numpy(weights).dtype)  # points outside the grid get no gradient
+        g_weights = prefaulted(D * P, as_numpy(weights).dtype)  # points outside the grid get no gradient
         # One [P, C] context gradient per worker: a pixel's points fall in several rows.
-        g_context = np.zeros((workers(), P, context.shape[1]), as_numpy(context).dtype)
+        g_context = prefaulted((workers(), P, context.shape[1]), as_numpy(context).dtype)
         grad = as_numpy(grad_bev.to(context.dtype))
         with kernel_call():
             _backward_kernel(*_kernel_args(weights, context, ctx.intervals), grad, g_weights, g_context)

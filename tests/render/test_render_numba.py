@@ -47,6 +47,27 @@ def test_blending_equals_the_torch_blending_across_tiles(M, opacity):
     assert 37 > TILE and 40 > 2 * TILE  # several tiles in both directions
 
 
+def test_features_read_through_rows_equal_a_sorted_copy_and_their_gradient_lands_in_place():
+    means2d, conics, opac, feats = _scene_2d(40, seed=7, size=20)
+    table = torch.randn(55, 3, generator=torch.Generator().manual_seed(3), dtype=DT)
+    rows = torch.randperm(55, generator=torch.Generator().manual_seed(4))[:40]
+    table_a, table_b = table.clone().requires_grad_(), table.clone().requires_grad_()
+    got = numba_blend(means2d, conics, opac, table_a, 20, 20, rows=rows)
+    want = numba_blend(means2d, conics, opac, table_b[rows], 20, 20)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    weights = torch.randn(20, 20, 3, generator=torch.Generator().manual_seed(5), dtype=DT)
+    (got * weights).sum().backward()
+    (want * weights).sum().backward()
+    torch.testing.assert_close(table_a.grad, table_b.grad, rtol=0, atol=1e-12)
+    unused = torch.ones(55, dtype=torch.bool)
+    unused[rows] = False
+    assert table_a.grad[unused].abs().max() == 0 and table_a.grad[rows].abs().sum() > 0
+    with pytest.raises(ValueError, match="rows must be"):
+        numba_blend(means2d, conics, opac, table, 20, 20, rows=rows + 55)
+    with pytest.raises(ValueError, match="pass rows"):
+        numba_blend(means2d, conics, opac, table, 20, 20)
+
+
 def test_tile_lists_longer_than_a_chunk_stop_in_later_chunks_or_never():
     """Faint Gaussians piled on a 16 x 16 image: each tile's list spans several chunks; the
     dense middle stops in a later chunk, the corners never stop."""
