@@ -59,3 +59,18 @@ def test_bench_generate_world_one_scene(benchmark, tmp_path):
 
     root = benchmark.pedantic(generate, rounds=2, iterations=1)
     assert (root / "bevkit_world.json").is_file()
+
+
+def test_bench_generate_demo_world_two_workers(benchmark, tmp_path):
+    """Issue 16's world target: the demo world (24 scenes x 10 samples at 800 x 450, one sweep
+    between keyframes), end to end with 2 worker processes, files written; at most 0.5 s per sample."""
+    runs = itertools.count()
+    samples = 24 * 10
+
+    def generate():
+        return generate_world(tmp_path / f"demo{next(runs)}", progress=False, workers=2)
+
+    root = benchmark.pedantic(generate, rounds=1, iterations=1)
+    benchmark.extra_info["samples"] = samples
+    benchmark.extra_info["seconds_per_sample"] = round(benchmark.stats.stats.min / samples, 4)
+    assert (root / "bevkit_world.json").is_file()
