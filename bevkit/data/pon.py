@@ -35,6 +35,8 @@ import numpy as np
 
 from bevkit.geometry import invert_rigid, make_transform
 
+from .protocol import DataError
+
 __all__ = [
     "PON_CLASSES",
     "MAP_CLASSES",
@@ -140,6 +142,9 @@ class PONTargets:
     valid: np.ndarray
 
     def of(self, name: str) -> np.ndarray:
+        """The ``[n_z, n_x]`` mask of one class of :data:`PON_CLASSES`."""
+        if name not in PON_CLASSES:
+            raise DataError(f"{name!r} is not one of PON's 14 classes: {', '.join(PON_CLASSES)}")
         return self.masks[PON_CLASSES.index(name)]
 
 

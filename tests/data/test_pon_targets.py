@@ -186,5 +186,5 @@ def test_pon_targets_of_a_camera(world, nusc):
     # Some of the grid is seen and some is not (beside the image, behind surfaces).
     assert 0.05 < targets.valid.mean() < 0.95
     assert targets.of("drivable_area")[targets.valid].any()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="'tram' is not one of PON's 14 classes: drivable_area"):
         targets.of("tram")
