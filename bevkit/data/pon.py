@@ -42,6 +42,8 @@ __all__ = [
     "MAP_CLASSES",
     "OBJECT_CLASSES",
     "TABLE_CLASSES",
+    "PON_CLASS_WEIGHTS",
+    "PON_PRIORS",
     "PONGrid",
     "PONTargets",
     "camera_plane_affine",
@@ -79,6 +81,25 @@ MAP_CLASSES = {
 }
 #: The object classes: the devkit's detection names, in its order.
 OBJECT_CLASSES = PON_CLASSES[4:]
+#: PON's class weights of positive cells in its balanced BCE (``configs/defaults.yml``), per class.
+PON_CLASS_WEIGHTS = (1.7, 5.9, 3.3, 4.6, 8.0, 10.3, 10.6, 6.9, 11.8, 30.1, 33.6, 41.2, 44.3, 15.9)
+#: PON's prior probability of a positive cell per class, which its classifier's bias starts at.
+PON_PRIORS = (
+    0.44679,
+    0.02407,
+    0.14491,
+    0.02994,
+    0.02086,
+    0.00477,
+    0.00156,
+    0.00189,
+    0.00084,
+    0.00119,
+    0.00019,
+    0.00012,
+    0.00031,
+    0.00176,
+)
 #: The 11 classes of the multi-class tables (PON, DiffBEV, TaDe, Splat2BEV), in their column order.
 TABLE_CLASSES = (
     "drivable_area",

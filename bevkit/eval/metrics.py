@@ -17,7 +17,7 @@ from torchmetrics import Metric
 
 from bevkit.data.batch import TaskTargets
 
-__all__ = ["BEVIoU", "visibility_valid_mask", "threshold_key"]
+__all__ = ["BEVIoU", "MultiClassIoU", "visibility_valid_mask", "threshold_key"]
 
 
 def threshold_key(threshold: float) -> str:
@@ -191,3 +191,58 @@ class BEVIoU(Metric):
 
     def extra_repr(self) -> str:
         return f"tasks={list(self.tasks)}, thresholds={list(self.thresholds)}"
+
+
+class MultiClassIoU(Metric):
+    """Per-class IoU over the valid cells of a split (PON's ``BinaryConfusionMatrix``), as a
+    :class:`torchmetrics.Metric`.
+
+    A cell counts for every class when the sample's ``valid [B, H, W]`` says so (in the image,
+    seen by the lidar); it is predicted positive where ``sigmoid(logit) > threshold``. States are
+    float64 ``tp``, ``fp``, ``fn`` of shape ``[K]``, summed across processes.
+
+    Args:
+        classes: class names, in the logits' channel order.
+        threshold: probability threshold (PON's ``score_thresh``: 0.5).
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, classes, threshold: float = 0.5, **kwargs):
+        super().__init__(**kwargs)
+        self.classes = tuple(classes)
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+        self.threshold = float(threshold)
+        for name in ("tp", "fp", "fn"):
+            self.add_state(name, torch.zeros(len(self.classes), dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, logits: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor) -> None:
+        """``logits, labels [B, K, H, W]``, ``valid [B, H, W]`` bool."""
+        if logits.shape != labels.shape or logits.shape[1] != len(self.classes):
+            raise ValueError(
+                f"MultiClassIoU: logits {tuple(logits.shape)} and labels {tuple(labels.shape)} must be "
+                f"[B, {len(self.classes)}, H, W]"
+            )
+        pred = torch.sigmoid(logits.detach().float()) > self.threshold
+        truth = labels.bool()
+        keep = valid.bool().unsqueeze(1)
+        dims = (0, 2, 3)
+        self.tp += (pred & truth & keep).sum(dims).double()
+        self.fp += (pred & ~truth & keep).sum(dims).double()
+        self.fn += (~pred & truth & keep).sum(dims).double()
+
+    def compute(self) -> dict[str, float]:
+        """``{class: IoU}`` (NaN for a class with neither ground truth nor predictions)."""
+        union = self.tp + self.fp + self.fn
+        iou = torch.where(union > 0, self.tp / union.clamp_min(1.0), torch.full_like(union, math.nan))
+        return {name: float(v) for name, v in zip(self.classes, iou, strict=True)}
+
+    def mean(self, classes=None) -> float:
+        """The mean IoU over ``classes`` (default: all), the tables' "mean" column; NaN-free classes only."""
+        ious = self.compute()
+        picked = [ious[c] for c in (classes or self.classes)]
+        defined = [v for v in picked if not math.isnan(v)]
+        return sum(defined) / len(defined) if defined else math.nan

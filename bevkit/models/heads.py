@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["BEVHeads", "TaskHead", "SEG_PRIOR"]
+__all__ = ["BEVHeads", "MultiClassHead", "TaskHead", "SEG_PRIOR"]
 
 # Prior probability of "object" that the seg logits start at (RetinaNet's focal-loss init).
 SEG_PRIOR = 0.1
@@ -78,3 +78,42 @@ class BEVHeads(nn.Module):
         if bev.dim() != 4 or bev.shape[1] != self.in_channels:
             raise ValueError(f"BEVHeads expects [B, {self.in_channels}, X, Y], got {tuple(bev.shape)}")
         return {task: self.heads[task](bev) for task in self.tasks}
+
+
+class MultiClassHead(nn.Module):
+    """One multi-label head for many classes (PON's setting): a shared 3x3 conv, then a 1x1 conv
+    to one logit per class, each bias starting at its class prior (PON's ``LinearClassifier``
+    starts at its per-class priors, ``bevkit.data.pon.PON_PRIORS``).
+
+    ``[B, C, X, Y]`` (bev) -> ``{"seg": [B, K, X, Y] logits}``.
+
+    Args:
+        in_channels: channels of the BEV encoder's output.
+        classes: class names, in output order.
+        priors: per-class prior probabilities in (0, 1); None = :data:`SEG_PRIOR` for all.
+        hidden_channels: hidden width; None = ``in_channels``.
+    """
+
+    def __init__(self, in_channels: int, classes, priors=None, hidden_channels: int | None = None):
+        super().__init__()
+        self.classes = tuple(classes)
+        if not self.classes or len(set(self.classes)) != len(self.classes):
+            raise ValueError(f"MultiClassHead needs unique class names, got {classes!r}")
+        priors = [SEG_PRIOR] * len(self.classes) if priors is None else [float(p) for p in priors]
+        if len(priors) != len(self.classes) or not all(0.0 < p < 1.0 for p in priors):
+            raise ValueError(f"MultiClassHead: {len(self.classes)} priors in (0, 1) needed, got {priors}")
+        hidden = hidden_channels or in_channels
+        self.in_channels = in_channels
+        self.shared = nn.Sequential(
+            nn.Conv2d(in_channels, hidden, 3, padding=1, bias=False),
+            nn.BatchNorm2d(hidden),
+            nn.ReLU(inplace=True),
+        )
+        self.seg = nn.Conv2d(hidden, len(self.classes), 1)
+        with torch.no_grad():
+            self.seg.bias.copy_(torch.tensor([math.log(p / (1.0 - p)) for p in priors]))
+
+    def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
+        if bev.dim() != 4 or bev.shape[1] != self.in_channels:
+            raise ValueError(f"MultiClassHead expects [B, {self.in_channels}, X, Y], got {tuple(bev.shape)}")
+        return {"seg": self.seg(self.shared(bev))}

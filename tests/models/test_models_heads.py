@@ -1,11 +1,13 @@
-"""Per-task heads: outputs, the low seg prior, separate parameters per task."""
+"""Per-task heads: outputs, the low seg prior, separate parameters per task; the multi-class head."""
 
 import math
 
 import pytest
 import torch
 
+from bevkit.data.pon import PON_CLASSES, PON_PRIORS
 from bevkit.models import SEG_PRIOR, BEVHeads
+from bevkit.models.heads import MultiClassHead
 
 
 def test_outputs_per_task():
@@ -42,3 +44,13 @@ def test_tasks_have_separate_parameters():
 def test_bad_task_lists(tasks):
     with pytest.raises(ValueError):
         BEVHeads(4, tasks)
+
+
+def test_multiclass_head_starts_each_class_at_its_prior():
+    head = MultiClassHead(8, PON_CLASSES, PON_PRIORS)
+    torch.nn.init.zeros_(head.seg.weight)
+    out = head(torch.randn(2, 8, 5, 6))["seg"]
+    assert out.shape == (2, 14, 5, 6)
+    torch.testing.assert_close(torch.sigmoid(out[0, :, 0, 0]), torch.tensor(PON_PRIORS), rtol=1e-5, atol=0)
+    with pytest.raises(ValueError, match="14 priors in"):
+        MultiClassHead(8, PON_CLASSES, [0.5])
