@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from bevkit.geometry import invert_rigid, make_transform
+from bevkit.geometry import BEVGrid, invert_rigid, make_transform
 
 from .protocol import DataError
 
@@ -46,7 +46,9 @@ __all__ = [
     "PON_PRIORS",
     "PONGrid",
     "PONTargets",
+    "PLANE_FROM_CAMERA",
     "camera_plane_affine",
+    "to_bev_raster",
     "fov_mask",
     "occlusion_mask",
     "rasterize_polygon",
@@ -144,6 +146,24 @@ class PONGrid:
         xz = np.asarray(xz, dtype=np.float64)
         return (xz - np.array([self.x_min, self.z_min])) / self.resolution
 
+    def as_bev_grid(self, z_bounds: tuple[float, float] = (-4.0, 2.0)) -> BEVGrid:
+        """The same cells as a :class:`BEVGrid` of the camera-plane frame (:data:`PLANE_FROM_CAMERA`).
+
+        bevkit's rasters run row 0 at the front and column 0 at the left; a PON mask becomes one
+        with :func:`to_bev_raster`. The cells' centres are PON's exactly, so the bounds sit half a
+        cell off PON's extents: x (forward) in ``[z_min - res / 2, z_max - res / 2]``, y (left)
+        in ``[-x_max + res / 2, -x_min + res / 2]``. ``z_bounds`` is PON's vertical region of
+        interest (``ymin = -2``, ``ymax = 4`` m along the camera's y, pointing down), in the
+        plane frame's up axis.
+        """
+        half = self.resolution / 2.0
+        return BEVGrid(
+            x_bounds=(self.z_min - half, self.z_max - half),
+            y_bounds=(-self.x_max + half, -self.x_min + half),
+            resolution=self.resolution,
+            z_bounds=z_bounds,
+        )
+
     def as_dict(self) -> dict:
         return {
             "frame": "camera (x right, z forward), cell (i, j) at (x_min + j res, z_min + i res)",
@@ -167,6 +187,19 @@ class PONTargets:
         if name not in PON_CLASSES:
             raise DataError(f"{name!r} is not one of PON's 14 classes: {', '.join(PON_CLASSES)}")
         return self.masks[PON_CLASSES.index(name)]
+
+
+#: The monocular sample's reference frame from the camera's: x forward (camera z), y left
+#: (camera -x), z up (camera -y), origin at the camera; PON's plane is its z = 0 plane.
+PLANE_FROM_CAMERA = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+
+
+def to_bev_raster(mask: np.ndarray) -> np.ndarray:
+    """PON-order ``[..., n_z, n_x]`` (row 0 nearest) to bevkit's ``[..., n_x, n_y]`` raster of
+    :meth:`PONGrid.as_bev_grid` (row 0 farthest, column 0 leftmost): the rows reversed."""
+    return np.ascontiguousarray(mask[..., ::-1, :])
 
 
 def camera_plane_affine(cam_to_global: np.ndarray) -> np.ndarray:

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from shapely import contains_xy
 from shapely.geometry import Polygon
 
 from bevkit.data.pon import (
     MAP_CLASSES,
     OBJECT_CLASSES,
+    PLANE_FROM_CAMERA,
     PON_CLASSES,
     TABLE_CLASSES,
     PONGrid,
@@ -21,6 +23,7 @@ from bevkit.data.pon import (
     object_masks,
     occlusion_mask,
     pon_targets,
+    to_bev_raster,
 )
 from bevkit.geometry import make_transform
 
@@ -49,6 +52,21 @@ def test_the_grid_is_pons_camera_frame_grid():
     np.testing.assert_allclose(GRID.to_cells([[-25.0, 1.0], [0.0, 10.0]]), [[0, 0], [100, 36]])
     assert len(PON_CLASSES) == 14 and set(TABLE_CLASSES) <= set(PON_CLASSES) and len(TABLE_CLASSES) == 11
     assert OBJECT_CLASSES[0] == "car" and list(MAP_CLASSES.values())[-1] == "carpark_area"
+
+
+def test_the_bev_grid_view_has_pons_cell_centres_in_the_plane_frame():
+    """Every bevkit cell centre of ``as_bev_grid``, moved back to the camera frame, is the PON
+    cell centre that ``to_bev_raster`` puts there."""
+    bev = GRID.as_bev_grid()
+    assert bev.shape == (196, 200)
+    centres = bev.cell_centers(dtype=torch.float64).numpy()  # [196, 200, 2] plane (x, y)
+    camera_from_plane = np.linalg.inv(PLANE_FROM_CAMERA)
+    n = centres.shape[0] * centres.shape[1]
+    plane = np.concatenate([centres.reshape(n, 2), np.zeros((n, 1)), np.ones((n, 1))], axis=1)
+    cam = (plane @ camera_from_plane.T)[:, [0, 2]].reshape(*centres.shape[:2], 2)  # camera (x, z)
+    x, z = GRID.centres()
+    pon_xz = np.stack(np.broadcast_arrays(x[None, :], z[:, None]), axis=-1)  # [196, 200, 2]
+    np.testing.assert_allclose(cam, to_bev_raster(np.moveaxis(pon_xz, -1, 0)).transpose(1, 2, 0), atol=1e-12)
 
 
 def test_fov_mask_equals_projecting_each_cell_centre():
