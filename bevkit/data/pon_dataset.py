@@ -1,0 +1,128 @@
+"""PON's monocular samples: each camera image of each keyframe on its own, with its targets on
+PON's camera-frame grid (:mod:`bevkit.data.pon`), read through the real devkit.
+
+A sample is a rig with one camera, so every view transform takes it unchanged: its reference
+("ego") frame is the camera-plane frame :data:`~bevkit.data.pon.PLANE_FROM_CAMERA` (origin at
+the camera, x forward, y left, z up along the camera's -y), whose BEV grid is
+:meth:`PONGrid.as_bev_grid`. The image is resized whole to PON's input size, 800 x 600 by
+default (not cropped: PON changes the aspect ratio), with the intrinsics scaled to match.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from bevkit.geometry import resize_affine
+
+from .nuscenes_dataset import _check_root_and_version, resolve_split
+from .pon import (
+    PLANE_FROM_CAMERA,
+    PON_CLASSES,
+    PONGrid,
+    _layer_polygons,
+    _sensor_to_global,
+    pon_targets,
+    to_bev_raster,
+)
+from .protocol import CAMERAS, DataError
+
+__all__ = ["PONDataset", "PON_INPUT_SIZE"]
+
+#: PON's input ``(height, width)`` (``img_size: [800, 600]`` in its configs, width first).
+PON_INPUT_SIZE = (600, 800)
+
+
+class PONDataset(torch.utils.data.Dataset):
+    """(keyframe, camera) pairs of a split, in scene order, then camera order.
+
+    Each item holds ``images [1, 3, H, W]`` float in [0, 1], ``intrinsics [1, 3, 3]`` for
+    ``(H, W)``, ``cam_to_ego [1, 4, 4]`` (camera to the camera-plane frame), ``ego_pose [4, 4]``
+    (camera-plane frame to global), ``labels [14, X, Y]`` bool in :data:`PON_CLASSES` order and
+    ``valid [X, Y]`` bool on the grid's bevkit raster (row 0 farthest, column 0 leftmost),
+    ``sample_token`` and ``camera``.
+
+    Args:
+        root, version, split: the data root, its version, and a split (``pon_train`` /
+            ``pon_val`` on nuScenes trainval, or a synthetic world's own).
+        cameras: the channels whose images become samples (PON uses all six).
+        grid: PON's grid.
+        input_size: ``(height, width)`` the images are resized to.
+    """
+
+    def __init__(
+        self,
+        root,
+        version: str = "v1.0-trainval",
+        split: str = "pon_train",
+        cameras=CAMERAS,
+        grid: PONGrid = PONGrid(),  # noqa: B008 - frozen dataclass
+        input_size: tuple[int, int] = PON_INPUT_SIZE,
+    ) -> None:
+        from nuscenes.nuscenes import NuScenes
+
+        self.root, self.version, self.split = Path(root).expanduser(), str(version), str(split)
+        self.grid, self.input_size, self.cameras = grid, tuple(int(v) for v in input_size), tuple(cameras)
+        _check_root_and_version(self.root, self.version)
+        self.nusc = NuScenes(version=self.version, dataroot=str(self.root), verbose=False)
+        scenes = set(resolve_split(self.root, self.version, self.split, [s["name"] for s in self.nusc.scene]))
+        self.items: list[tuple[str, str]] = []
+        self._location: dict[str, str] = {}
+        for scene in self.nusc.scene:
+            if scene["name"] not in scenes:
+                continue
+            token = scene["first_sample_token"]
+            while token:
+                sample = self.nusc.get("sample", token)
+                missing = [c for c in self.cameras if c not in sample["data"]]
+                if missing:
+                    raise DataError(f"sample {token} has no {', '.join(missing)}; pass cameras= the rig has")
+                self.items += [(token, channel) for channel in self.cameras]
+                self._location[token] = self.nusc.get("log", scene["log_token"])["location"]
+                token = sample["next"]
+        self._maps: dict = {}
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _map(self, location: str):
+        """``(NuScenesMap, layer -> polygons)`` of a location, extracted once per process."""
+        if location not in self._maps:
+            from nuscenes.map_expansion.map_api import NuScenesMap
+
+            from .pon import MAP_CLASSES
+
+            nusc_map = NuScenesMap(dataroot=str(self.root), map_name=location)
+            self._maps[location] = (
+                nusc_map,
+                {layer: _layer_polygons(nusc_map, layer) for layer in MAP_CLASSES.values()},
+            )
+        return self._maps[location]
+
+    def __getitem__(self, index: int) -> dict:
+        sample_token, channel = self.items[index]
+        sd = self.nusc.get("sample_data", self.nusc.get("sample", sample_token)["data"][channel])
+        nusc_map, polygons = self._map(self._location[sample_token])
+        targets = pon_targets(self.nusc, nusc_map, sd["token"], self.grid, polygons)
+        height, width = self.input_size
+        image = Image.open(self.root / sd["filename"]).convert("RGB").resize((width, height), Image.BILINEAR)
+        K = np.asarray(self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
+        K = resize_affine(width / sd["width"], height / sd["height"]) @ K  # bevkit's half-pixel rule
+        plane_to_global = _sensor_to_global(self.nusc, sd) @ np.linalg.inv(PLANE_FROM_CAMERA)
+        return {
+            "images": torch.from_numpy(np.asarray(image).transpose(2, 0, 1).copy()).float().div_(255)[None],
+            "intrinsics": torch.from_numpy(K).float()[None],
+            "cam_to_ego": torch.from_numpy(PLANE_FROM_CAMERA).float()[None],
+            "ego_pose": torch.from_numpy(plane_to_global),
+            "labels": torch.from_numpy(to_bev_raster(targets.masks)),
+            "valid": torch.from_numpy(to_bev_raster(targets.valid)),
+            "sample_token": sample_token,
+            "camera": channel,
+        }
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        return PON_CLASSES

@@ -1,0 +1,45 @@
+"""PON's monocular samples: one camera per item, PON's input size, the targets on the camera-plane grid."""
+
+import numpy as np
+import pytest
+import torch
+
+from bevkit.data.pon import PON_CLASSES, PONGrid, _sensor_to_global, pon_targets, to_bev_raster
+from bevkit.data.pon_dataset import PONDataset
+from bevkit.data.protocol import CAMERAS, DataError
+
+
+def test_each_camera_of_each_keyframe_is_a_sample_on_pons_grid(world, nusc):
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    ds = PONDataset(world.root, world.version, world.val_split)
+    keyframes = len({token for token, _ in ds.items})
+    assert len(ds) == keyframes * len(CAMERAS) and ds.items[0][1] == CAMERAS[0]
+    item = ds[1]
+    assert item["images"].shape == (1, 3, 600, 800) and 0 <= item["images"].min() <= item["images"].max() <= 1
+    assert item["labels"].shape == (len(PON_CLASSES), 196, 200) and item["valid"].shape == (196, 200)
+    sd = nusc.get("sample_data", nusc.get("sample", item["sample_token"])["data"][item["camera"]])
+    # The camera-plane frame composes back to the devkit's camera pose.
+    cam_to_global = item["ego_pose"].numpy() @ item["cam_to_ego"][0].double().numpy()
+    np.testing.assert_allclose(cam_to_global, _sensor_to_global(nusc, sd), atol=1e-6)
+    # A point projects to the same place of the resized image as of the original, scaled.
+    K0 = np.asarray(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
+    p = np.array([1.2, -0.4, 9.0])
+    u0, u1 = K0 @ p, item["intrinsics"][0].double().numpy() @ p
+    np.testing.assert_allclose(
+        u1[:2] / u1[2], u0[:2] / u0[2] * [800 / sd["width"], 600 / sd["height"]], rtol=1e-6
+    )
+    location = nusc.get(
+        "log", nusc.get("scene", nusc.get("sample", item["sample_token"])["scene_token"])["log_token"]
+    )
+    want = pon_targets(
+        nusc, NuScenesMap(dataroot=str(world.root), map_name=location["location"]), sd["token"], PONGrid()
+    )
+    np.testing.assert_array_equal(item["labels"].numpy(), to_bev_raster(want.masks))
+    np.testing.assert_array_equal(item["valid"].numpy(), to_bev_raster(want.valid))
+    assert item["labels"].dtype == torch.bool
+
+
+def test_a_pon_split_on_a_root_without_its_scenes_is_one_line(world):
+    with pytest.raises(DataError, match=r"split 'pon_val' .* 148 .* missing"):
+        PONDataset(world.root, world.version, "pon_val")
