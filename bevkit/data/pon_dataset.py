@@ -5,7 +5,10 @@ A sample is a rig with one camera, so every view transform takes it unchanged: i
 ("ego") frame is the camera-plane frame :data:`~bevkit.data.pon.PLANE_FROM_CAMERA` (origin at
 the camera, x forward, y left, z up along the camera's -y), whose BEV grid is
 :meth:`PONGrid.as_bev_grid`. The image is resized whole to PON's input size, 800 x 600 by
-default (not cropped: PON changes the aspect ratio), with the intrinsics scaled to match.
+default (not cropped: PON changes the aspect ratio), with the intrinsics scaled to match. bevkit's
+backbones need sizes divisible by their coarsest stride (32), which 600 is not, so the image is
+then padded at the bottom with black rows to the next multiple (800 x 608; the intrinsics do not
+change): a departure from PON, whose FPN takes any size.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from .pon import (
 )
 from .protocol import CAMERAS, DataError
 
-__all__ = ["PONDataset", "PON_INPUT_SIZE"]
+__all__ = ["PONDataset", "PON_INPUT_SIZE", "collate_pon"]
 
 #: PON's input ``(height, width)`` (``img_size: [800, 600]`` in its configs, width first).
 PON_INPUT_SIZE = (600, 800)
@@ -51,6 +54,7 @@ class PONDataset(torch.utils.data.Dataset):
         cameras: the channels whose images become samples (PON uses all six).
         grid: PON's grid.
         input_size: ``(height, width)`` the images are resized to.
+        pad_multiple: black rows added at the bottom up to a multiple of this (1: none).
     """
 
     def __init__(
@@ -61,11 +65,15 @@ class PONDataset(torch.utils.data.Dataset):
         cameras=CAMERAS,
         grid: PONGrid = PONGrid(),  # noqa: B008 - frozen dataclass
         input_size: tuple[int, int] = PON_INPUT_SIZE,
+        pad_multiple: int = 32,
     ) -> None:
         from nuscenes.nuscenes import NuScenes
 
         self.root, self.version, self.split = Path(root).expanduser(), str(version), str(split)
         self.grid, self.input_size, self.cameras = grid, tuple(int(v) for v in input_size), tuple(cameras)
+        if pad_multiple < 1:
+            raise DataError(f"pad_multiple must be at least 1, got {pad_multiple}")
+        self.pad_multiple = int(pad_multiple)
         _check_root_and_version(self.root, self.version)
         self.nusc = NuScenes(version=self.version, dataroot=str(self.root), verbose=False)
         scenes = set(resolve_split(self.root, self.version, self.split, [s["name"] for s in self.nusc.scene]))
@@ -112,8 +120,10 @@ class PONDataset(torch.utils.data.Dataset):
         K = np.asarray(self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
         K = resize_affine(width / sd["width"], height / sd["height"]) @ K  # bevkit's half-pixel rule
         plane_to_global = _sensor_to_global(self.nusc, sd) @ np.linalg.inv(PLANE_FROM_CAMERA)
+        padded = np.zeros((-(-height // self.pad_multiple) * self.pad_multiple, width, 3), np.uint8)
+        padded[:height] = np.asarray(image)
         return {
-            "images": torch.from_numpy(np.asarray(image).transpose(2, 0, 1).copy()).float().div_(255)[None],
+            "images": torch.from_numpy(padded.transpose(2, 0, 1).copy()).float().div_(255)[None],
             "intrinsics": torch.from_numpy(K).float()[None],
             "cam_to_ego": torch.from_numpy(PLANE_FROM_CAMERA).float()[None],
             "ego_pose": torch.from_numpy(plane_to_global),
@@ -126,3 +136,31 @@ class PONDataset(torch.utils.data.Dataset):
     @property
     def classes(self) -> tuple[str, ...]:
         return PON_CLASSES
+
+
+def collate_pon(items: list[dict]):
+    """Collate :class:`PONDataset` items: ``(Batch, labels [B, 14, X, Y] bool, valid [B, X, Y] bool)``.
+
+    The :class:`~bevkit.data.batch.Batch` holds the one-camera rigs (``images [B, 1, 3, H, W]``)
+    and no per-task targets: PON's are the multi-class ``labels`` and ``valid``.
+    """
+    from bevkit.geometry import Cameras
+
+    from .batch import Batch
+
+    if not items:
+        raise ValueError("collate_pon got an empty list")
+    images = torch.stack([it["images"] for it in items])
+    cameras = Cameras(
+        intrinsics=torch.stack([it["intrinsics"] for it in items]),
+        cam_to_ego=torch.stack([it["cam_to_ego"] for it in items]),
+        image_hw=tuple(images.shape[-2:]),
+    )
+    batch = Batch(
+        images=images,
+        cameras=cameras,
+        ego_pose=torch.stack([it["ego_pose"] for it in items]),
+        targets={},
+        sample_tokens=[it["sample_token"] for it in items],
+    )
+    return batch, torch.stack([it["labels"] for it in items]), torch.stack([it["valid"] for it in items])

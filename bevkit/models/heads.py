@@ -85,17 +85,29 @@ class MultiClassHead(nn.Module):
     to one logit per class, each bias starting at its class prior (PON's ``LinearClassifier``
     starts at its per-class priors, ``bevkit.data.pon.PON_PRIORS``).
 
-    ``[B, C, X, Y]`` (bev) -> ``{"seg": [B, K, X, Y] logits}``.
+    ``[B, C, X, Y]`` (bev) -> ``{task: {"seg": [B, K, X, Y] logits}}``: one task whose
+    segmentation has a channel per class, so :class:`~bevkit.transforms.bev_model.BEVModel`'s
+    per-task handling (two-pass merges, unsampled cells) applies unchanged.
 
     Args:
         in_channels: channels of the BEV encoder's output.
         classes: class names, in output order.
         priors: per-class prior probabilities in (0, 1); None = :data:`SEG_PRIOR` for all.
         hidden_channels: hidden width; None = ``in_channels``.
+        task: the name of the one task.
     """
 
-    def __init__(self, in_channels: int, classes, priors=None, hidden_channels: int | None = None):
+    def __init__(
+        self,
+        in_channels: int,
+        classes,
+        priors=None,
+        hidden_channels: int | None = None,
+        task: str = "classes",
+    ):
         super().__init__()
+        self.task = task
+        self.tasks = (task,)
         self.classes = tuple(classes)
         if not self.classes or len(set(self.classes)) != len(self.classes):
             raise ValueError(f"MultiClassHead needs unique class names, got {classes!r}")
@@ -116,4 +128,4 @@ class MultiClassHead(nn.Module):
     def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
         if bev.dim() != 4 or bev.shape[1] != self.in_channels:
             raise ValueError(f"MultiClassHead expects [B, {self.in_channels}, X, Y], got {tuple(bev.shape)}")
-        return {"seg": self.seg(self.shared(bev))}
+        return {self.task: {"seg": self.seg(self.shared(bev))}}

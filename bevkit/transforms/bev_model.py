@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from bevkit.data.batch import Batch
 from bevkit.geometry import BEVGrid
 from bevkit.models import BEVEncoder, BEVHeads, build_backbone
+from bevkit.models.heads import MultiClassHead
 
 from .base import FeatureLevel, TransformInputs, TransformOutput, ViewTransform, contiguous_bev
 from .registry import get_transform_class
@@ -211,6 +212,8 @@ def build_bev_model(
     head_channels: int | None = None,
     tasks: tuple[str, ...] | list[str] = ("vehicle",),
     grid: BEVGrid | None = None,
+    classes: tuple[str, ...] | None = None,
+    class_priors: tuple[float, ...] | None = None,
 ) -> BEVModel:
     """Build a :class:`BEVModel` around the registered transform ``transform_name``.
 
@@ -224,6 +227,9 @@ def build_bev_model(
         head_channels: hidden width of each task head; ``None`` = the BEV encoder's output width.
         tasks: one head per task.
         grid: the BEV grid (default: 200 x 200 cells of 0.5 m).
+        classes: instead of per-task heads, one multi-label head with a logit per class (PON's
+            setting: ``bevkit.data.pon.PON_CLASSES`` on ``PONGrid().as_bev_grid()``), its
+            biases at ``class_priors``; its predictions are ``preds["classes"]["seg"]``.
     """
     grid = BEVGrid() if grid is None else grid
     cls = get_transform_class(transform_name)
@@ -235,5 +241,8 @@ def build_bev_model(
     if view_transform.out_channels < 1:
         raise RuntimeError(f"transform {transform_name!r} did not set out_channels in __init__")
     bev_encoder = BEVEncoder(view_transform.out_channels, width=bev_width)
-    heads = BEVHeads(bev_encoder.out_channels, list(tasks), hidden_channels=head_channels)
+    if classes is not None:
+        heads = MultiClassHead(bev_encoder.out_channels, classes, class_priors, hidden_channels=head_channels)
+    else:
+        heads = BEVHeads(bev_encoder.out_channels, list(tasks), hidden_channels=head_channels)
     return BEVModel(image_backbone, view_transform, bev_encoder, heads)

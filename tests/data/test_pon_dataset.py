@@ -16,7 +16,9 @@ def test_each_camera_of_each_keyframe_is_a_sample_on_pons_grid(world, nusc):
     keyframes = len({token for token, _ in ds.items})
     assert len(ds) == keyframes * len(CAMERAS) and ds.items[0][1] == CAMERAS[0]
     item = ds[1]
-    assert item["images"].shape == (1, 3, 600, 800) and 0 <= item["images"].min() <= item["images"].max() <= 1
+    # 800 x 600, padded at the bottom to 608 rows for the backbones' stride 32
+    assert item["images"].shape == (1, 3, 608, 800) and 0 <= item["images"].min() <= item["images"].max() <= 1
+    assert item["images"][0, :, 600:].abs().max() == 0 and item["images"][0, :, :600].max() > 0
     assert item["labels"].shape == (len(PON_CLASSES), 196, 200) and item["valid"].shape == (196, 200)
     sd = nusc.get("sample_data", nusc.get("sample", item["sample_token"])["data"][item["camera"]])
     # The camera-plane frame composes back to the devkit's camera pose.

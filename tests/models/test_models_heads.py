@@ -49,7 +49,7 @@ def test_bad_task_lists(tasks):
 def test_multiclass_head_starts_each_class_at_its_prior():
     head = MultiClassHead(8, PON_CLASSES, PON_PRIORS)
     torch.nn.init.zeros_(head.seg.weight)
-    out = head(torch.randn(2, 8, 5, 6))["seg"]
+    out = head(torch.randn(2, 8, 5, 6))["classes"]["seg"]
     assert out.shape == (2, 14, 5, 6)
     torch.testing.assert_close(torch.sigmoid(out[0, :, 0, 0]), torch.tensor(PON_PRIORS), rtol=1e-5, atol=0)
     with pytest.raises(ValueError, match="14 priors in"):
