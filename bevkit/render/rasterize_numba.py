@@ -6,21 +6,28 @@ exp(-sigma))``, pairs below 1/255 skipped, a pixel stops before the Gaussian tha
 ``T`` to ``1e-4`` or below, no gradient through the 0.999 clamp), structured like gsplat's
 CUDA kernels rather than like the torch backend's sparse products:
 
-1. **Tile binning.** Each Gaussian's padded ``alpha >= 1/255`` ellipse gives a box of
-   ``TILE x TILE`` tiles; a count, a prefix sum and a fill list every tile's Gaussians. The
-   input is already front to back, and the fill keeps that order, so no per-tile sort is
-   needed (gsplat sorts by ``(tile, depth)`` keys because its input is not sorted).
-2. **Forward**, parallel over tiles: the tile copies its Gaussians' 2D parameters into one
-   contiguous block (gsplat's shared-memory batch); each pixel computes ``sigma`` against the
-   whole list in one SIMD pass, then walks it front to back with a float64 transmittance,
-   taking the exponential only under the padded 1/255 level, and stops early; it keeps its
-   final ``T`` and how far it walked.
-3. **Backward**, parallel over tiles: each pixel walks back to front from where it stopped,
+1. **Tile binning.** Each Gaussian's 2D parameters, padded ``alpha >= 1/255`` level and
+   opacity are packed into one float64 row; its padded ellipse gives a box of ``TILE x TILE``
+   tiles; a count, a prefix sum and a fill list every tile's Gaussians. The input is already
+   front to back, and the fill keeps that order, so no per-tile sort is needed (gsplat sorts
+   by ``(tile, depth)`` keys because its input is not sorted).
+2. **Chunks and candidates.** A tile reads its list in chunks (gsplat's shared-memory batch;
+   the forward's first is ``FIRST_CHUNK`` long, doubling up to ``CHUNK``). Each entry of a
+   chunk is cut into one exact column span per tile row, which lists it for the pixels it can
+   reach: a pixel never evaluates a Gaussian that cannot reach it.
+3. **Forward**, parallel over tiles: each pixel walks its candidates front to back with a
+   float64 transmittance and stops early; the tile stops reading once every pixel stopped.
+   A pixel keeps its final ``T`` and how far along the tile's list it walked.
+4. **Backward**, parallel over tiles: each pixel walks back to front from where it stopped,
    recovering ``T`` by division from the stored final value, as gsplat does, with a running
-   sum of what lies behind. No per-pair tensor is ever built. A tile accumulates its
-   Gaussians' gradients in a contiguous block and adds it once to its worker's buffers
-   (tiles are dealt round-robin to ``workers`` workers, so the sum is deterministic), which
-   are summed at the end.
+   sum of what lies behind. No per-pair tensor is ever built. A chunk accumulates its
+   Gaussians' gradients in a contiguous block and adds the touched ones once to its worker's
+   buffers (tiles are dealt round-robin to ``workers`` workers, so the sum is deterministic),
+   which are summed in place at the end.
+
+The hot loops index 2D arrays (``feats[g, ch]``) rather than taking row views, whose
+reference counting is an atomic shared by the threads, and every large buffer is filled
+before a parallel loop (:func:`~bevkit.render.numba_runtime.prefaulted`).
 
 Why numba: no pip-installable, differentiable CPU Gaussian rasteriser exists, and numba
 compiles the loops with the LLVM it ships (no system compiler, nothing to build at install
