@@ -1,16 +1,16 @@
 """What every numba kernel call in bevkit shares: one lock, torch's thread count, a worker cap.
 
-numba's default "workqueue" threading layer aborts the process when two Python threads run
-parallel kernels at once, so every parallel kernel of bevkit (the rasteriser's, LSS's
-interval pooling) runs under the one lock here, with numba's thread count set to torch's
-(the benchmarks pin 2). Importing this module does not import numba.
+numba's "workqueue" threading layer (the one bevkit picks, below) aborts the process when two
+Python threads run parallel kernels at once, so every parallel kernel of bevkit (the
+rasteriser's, LSS's interval pooling) runs under the one lock here, with numba's thread count
+set to torch's (the benchmarks pin 2). Importing this module does not import numba.
 
 The threading layer is numba's own "workqueue" unless the user names one
-(``NUMBA_THREADING_LAYER``) or numba already started one: its "omp" layer is a second
-OpenMP pool beside torch's, and on the 2-core dev machine a kernel called between torch ops
-ran about 1.5x slower under it (the rasteriser's backward 191 ms against 134 ms, the same
-step; docs/rasteriser.md). The lock already makes workqueue's one limit, no concurrent
-launches, harmless.
+(``NUMBA_THREADING_LAYER``) or numba already started one: its "omp" layer is a second OpenMP
+pool beside torch's, and on the 2-core dev machine a kernel called between torch ops ran about
+1.4x slower under it (the rasteriser's backward 191 ms against 134 ms in back-to-back runs of
+the same step; docs/rasteriser.md). The lock already makes workqueue's one limit, no
+concurrent launches, harmless.
 """
 
 from __future__ import annotations
