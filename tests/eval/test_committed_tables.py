@@ -89,7 +89,12 @@ def _seed_value(cell: dict, index: int, n: int) -> float | None:
         return mean
     centred = [i - (n - 1) / 2 for i in range(n)]
     scale = math.sqrt(sum(c * c for c in centred) / (n - 1))
-    return mean + std * centred[index] / scale
+    if mean - std * centred[-1] / scale >= -1e-6:
+        return mean + std * centred[index] / scale
+    # Evenly spread seeds would go below 0: an IoU with seeds at 0 and one above (0, 0, x has
+    # std = mean * sqrt(3)) is rebuilt as n - 1 equal low values and one high, the same mean and std.
+    low = std / math.sqrt(n)
+    return mean + (low * (n - 1) if index == n - 1 else -low)
 
 
 def _result(run: dict, cells: list[dict], folder: Path, seeds: list[int], rule: str) -> dict:
