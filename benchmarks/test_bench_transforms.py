@@ -9,6 +9,8 @@ Run: .venv/bin/pytest benchmarks/test_bench_transforms.py --benchmark-enable -q
 * Simple-BEV lifting (200 x 8 x 200 voxels, C = 128 at stride 8, 6 cameras, masked mean, Z into
   channels): bevkit's sparse operator against the straightforward ``grid_sample`` of every voxel
   in every camera.
+* The same two on a new rig every call (``test_bench_lifting_on_a_new_rig_each_call``): what
+  training with camera augmentation costs them, their per-rig caches never hitting.
 * Every registered transform (plugins included) behind the same backbone at 224x480, batch 1:
   the transform's forward latency and peak memory, the whole BEVModel's, and the training-step
   time of the whole BEVModel.
@@ -253,6 +255,47 @@ def test_bench_simplebev_lifting(benchmark, impl, mode):
     bev = benchmark.pedantic(run, rounds=3 if impl == "bevkit" else 2, warmup_rounds=1)
     benchmark.extra_info["peak_mb"] = fresh_process_peak_mb(f"simplebev|{impl}|{mode}")
     assert bev.shape == (1, 8 * 128, 200, 200)
+
+
+# ------------------------------------------------- a new rig every call (augmented training)
+def _new_rig_each_call(cams: Cameras):
+    """A callable giving ``cams`` with the principal point moved by a new fraction of a pixel on
+    each call: what per-sample camera augmentation does to the per-rig caches (every step misses)."""
+    calls = iter(range(1, 1_000_000))
+
+    def fresh() -> Cameras:
+        K = cams.intrinsics.clone()
+        K[..., 0, 2] += 0.037 * next(calls)
+        return Cameras(K, cams.cam_to_ego, cams.image_hw)
+
+    return fresh
+
+
+@pytest.mark.parametrize("transform", ["lss", "simplebev"])
+def test_bench_lifting_on_a_new_rig_each_call(benchmark, transform):
+    """Forward+backward of LSS's interval pooling and Simple-BEV's lifting at 224x480 when the rig
+    changes every call, so their per-rig caches never hit (training with camera augmentation)."""
+    if transform == "lss":
+        depth, context, cams, depths = _lss_inputs("224x480")
+        fresh, grad = _new_rig_each_call(cams), torch.randn(1, 64, *GRID.shape)
+
+        def run():
+            bev = LSS_IMPLS["bevkit"](depth, context, fresh(), depths)
+            bev.backward(grad)
+            depth.grad = context.grad = None
+    else:
+        torch.manual_seed(0)
+        features = torch.randn(1, 6, 128, 28, 60, requires_grad=True)
+        cams = nuscenes_rig(224, 480).scaled(8)
+        fresh = _new_rig_each_call(cams)
+        with torch.no_grad():
+            grad = torch.randn_like(SIMPLEBEV_IMPLS["bevkit"](features, cams))
+
+        def run():
+            SIMPLEBEV_IMPLS["bevkit"](features, fresh()).backward(grad)
+            features.grad = None
+
+    benchmark.pedantic(run, rounds=5, warmup_rounds=1)
 
 
 # ---------------------------------------------------------------- whole transforms, 224x480
