@@ -67,15 +67,13 @@ class PONDataset(torch.utils.data.Dataset):
         input_size: tuple[int, int] = PON_INPUT_SIZE,
         pad_multiple: int = 32,
     ) -> None:
-        from nuscenes.nuscenes import NuScenes
-
         self.root, self.version, self.split = Path(root).expanduser(), str(version), str(split)
         self.grid, self.input_size, self.cameras = grid, tuple(int(v) for v in input_size), tuple(cameras)
         if pad_multiple < 1:
             raise DataError(f"pad_multiple must be at least 1, got {pad_multiple}")
         self.pad_multiple = int(pad_multiple)
         _check_root_and_version(self.root, self.version)
-        self.nusc = NuScenes(version=self.version, dataroot=str(self.root), verbose=False)
+        self._nusc = None
         scenes = set(resolve_split(self.root, self.version, self.split, [s["name"] for s in self.nusc.scene]))
         self.items: list[tuple[str, str]] = []
         self._location: dict[str, str] = {}
@@ -95,6 +93,26 @@ class PONDataset(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self.items)
+
+    @property
+    def nusc(self):
+        """The devkit ``NuScenes``, loaded on first use (and again in each DataLoader worker)."""
+        if self._nusc is None:
+            from nuscenes.nuscenes import NuScenes
+
+            try:
+                self._nusc = NuScenes(version=self.version, dataroot=str(self.root), verbose=False)
+            except (OSError, ValueError, KeyError, AssertionError) as err:
+                raise DataError(
+                    f"the devkit cannot load {self.version} under {self.root} "
+                    f"({type(err).__name__}: {err}); check its tables or regenerate it"
+                ) from None
+        return self._nusc
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_nusc"], state["_maps"] = None, {}  # reloaded in the worker, not pickled
+        return state
 
     def _map(self, location: str):
         """``(NuScenesMap, layer -> polygons)`` of a location, extracted once per process."""

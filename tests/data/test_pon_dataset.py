@@ -1,5 +1,7 @@
 """PON's monocular samples: one camera per item, PON's input size, the targets on the camera-plane grid."""
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -40,6 +42,9 @@ def test_each_camera_of_each_keyframe_is_a_sample_on_pons_grid(world, nusc):
     np.testing.assert_array_equal(item["labels"].numpy(), to_bev_raster(want.masks))
     np.testing.assert_array_equal(item["valid"].numpy(), to_bev_raster(want.valid))
     assert item["labels"].dtype == torch.bool
+    # A DataLoader worker gets the dataset without the devkit tables and reloads them.
+    clone = pickle.loads(pickle.dumps(ds))
+    assert clone._nusc is None and torch.equal(clone[1]["labels"], item["labels"])
 
 
 def test_a_pon_split_on_a_root_without_its_scenes_is_one_line(world):
