@@ -26,6 +26,7 @@ the single-thread process CPU time of the lifting cases (or of the named ``CASES
 from __future__ import annotations
 
 import gc
+import itertools
 import json
 import os
 import subprocess
@@ -261,7 +262,7 @@ def test_bench_simplebev_lifting(benchmark, impl, mode):
 def _new_rig_each_call(cams: Cameras):
     """A callable giving ``cams`` with the principal point moved by a new fraction of a pixel on
     each call: what per-sample camera augmentation does to the per-rig caches (every step misses)."""
-    calls = iter(range(1, 1_000_000))
+    calls = itertools.count(1)
 
     def fresh() -> Cameras:
         K = cams.intrinsics.clone()

@@ -8,7 +8,7 @@ import torch
 
 from bevkit.geometry import Cameras
 
-__all__ = ["TaskTargets", "Batch", "collate_samples"]
+__all__ = ["TaskTargets", "Batch", "collate_samples", "stack_rigs"]
 
 
 @dataclass
@@ -76,6 +76,17 @@ class Batch:
         )
 
 
+def stack_rigs(samples: list[dict]) -> tuple[torch.Tensor, Cameras]:
+    """``(images [B, N, 3, H, W], Cameras)`` of per-sample ``images``, ``intrinsics`` and ``cam_to_ego``."""
+    images = torch.stack([s["images"] for s in samples])
+    cameras = Cameras(
+        intrinsics=torch.stack([s["intrinsics"] for s in samples]),
+        cam_to_ego=torch.stack([s["cam_to_ego"] for s in samples]),
+        image_hw=tuple(images.shape[-2:]),
+    )
+    return images, cameras
+
+
 def collate_samples(samples: list[dict]) -> Batch:
     """Collate the per-sample dicts of :class:`bevkit.data.NuScenesBEVDataset` into a :class:`Batch`.
 
@@ -86,12 +97,7 @@ def collate_samples(samples: list[dict]) -> Batch:
     """
     if not samples:
         raise ValueError("collate_samples got an empty list")
-    images = torch.stack([s["images"] for s in samples])
-    cameras = Cameras(
-        intrinsics=torch.stack([s["intrinsics"] for s in samples]),
-        cam_to_ego=torch.stack([s["cam_to_ego"] for s in samples]),
-        image_hw=tuple(images.shape[-2:]),
-    )
+    images, cameras = stack_rigs(samples)
     targets = {}
     for task in samples[0]["targets"]:
         targets[task] = TaskTargets(

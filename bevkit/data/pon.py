@@ -55,6 +55,8 @@ __all__ = [
     "object_masks",
     "map_masks",
     "pon_targets",
+    "layer_polygons",
+    "sensor_to_global",
 ]
 
 #: PON's 14 classes in its label order (``NUSCENES_CLASS_NAMES``).
@@ -279,7 +281,7 @@ def object_masks(boxes, cam_to_global: np.ndarray, grid: PONGrid) -> tuple[np.nd
     return masks, unmapped
 
 
-def _layer_polygons(nusc_map, layer: str) -> list:
+def layer_polygons(nusc_map, layer: str) -> list:
     """Every valid shapely polygon of a devkit map layer (``drivable_area`` records hold several)."""
     records = getattr(nusc_map, layer)
     if layer == "drivable_area":
@@ -323,8 +325,8 @@ def map_masks(nusc_map, cam_to_global: np.ndarray, grid: PONGrid, polygons=None)
     n_z, n_x = grid.shape
     out = np.zeros((len(MAP_CLASSES), n_z, n_x), np.uint8)
     for k, layer in enumerate(MAP_CLASSES.values()):
-        layer_polygons = polygons[layer] if polygons is not None else _layer_polygons(nusc_map, layer)
-        for polygon in layer_polygons:
+        of_layer = polygons[layer] if polygons is not None else layer_polygons(nusc_map, layer)
+        for polygon in of_layer:
             if not polygon.intersects(patch):
                 continue
             _fill_shapely(
@@ -340,13 +342,13 @@ def pon_targets(nusc, nusc_map, camera_token: str, grid: PONGrid = PONGrid(), po
     from nuscenes.utils.data_classes import LidarPointCloud
 
     cam = nusc.get("sample_data", camera_token)
-    cam_to_global = _sensor_to_global(nusc, cam)
+    cam_to_global = sensor_to_global(nusc, cam)
     objects, unmapped = object_masks(nusc.get_boxes(camera_token), cam_to_global, grid)
     static = map_masks(nusc_map, cam_to_global, grid, polygons)
     sample = nusc.get("sample", cam["sample_token"])
     lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
     cloud = LidarPointCloud.from_file(nusc.get_sample_data_path(lidar["token"])).points[:3].T
-    lidar_to_cam = invert_rigid(cam_to_global) @ _sensor_to_global(nusc, lidar)
+    lidar_to_cam = invert_rigid(cam_to_global) @ sensor_to_global(nusc, lidar)
     points_cam = cloud @ lidar_to_cam[:3, :3].T + lidar_to_cam[:3, 3]
     intrinsics = np.asarray(nusc.get("calibrated_sensor", cam["calibrated_sensor_token"])["camera_intrinsic"])
     valid = fov_mask(grid, intrinsics, cam["width"]) & ~occlusion_mask(grid, points_cam) & (unmapped == 0)
@@ -354,7 +356,7 @@ def pon_targets(nusc, nusc_map, camera_token: str, grid: PONGrid = PONGrid(), po
     return PONTargets(masks=masks, valid=valid)
 
 
-def _sensor_to_global(nusc, sample_data: dict) -> np.ndarray:
+def sensor_to_global(nusc, sample_data: dict) -> np.ndarray:
     """``sensor_to_global [4, 4]`` of a sample_data record: its ego pose times its calibration."""
     sensor = nusc.get("calibrated_sensor", sample_data["calibrated_sensor_token"])
     pose = nusc.get("ego_pose", sample_data["ego_pose_token"])

@@ -24,11 +24,10 @@ from bevkit.geometry import resize_affine
 from .nuscenes_dataset import _check_root_and_version, resolve_split
 from .pon import (
     PLANE_FROM_CAMERA,
-    PON_CLASSES,
     PONGrid,
-    _layer_polygons,
-    _sensor_to_global,
+    layer_polygons,
     pon_targets,
+    sensor_to_global,
     to_bev_raster,
 )
 from .protocol import CAMERAS, DataError
@@ -124,7 +123,7 @@ class PONDataset(torch.utils.data.Dataset):
             nusc_map = NuScenesMap(dataroot=str(self.root), map_name=location)
             self._maps[location] = (
                 nusc_map,
-                {layer: _layer_polygons(nusc_map, layer) for layer in MAP_CLASSES.values()},
+                {layer: layer_polygons(nusc_map, layer) for layer in MAP_CLASSES.values()},
             )
         return self._maps[location]
 
@@ -137,7 +136,7 @@ class PONDataset(torch.utils.data.Dataset):
         image = Image.open(self.root / sd["filename"]).convert("RGB").resize((width, height), Image.BILINEAR)
         K = np.asarray(self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
         K = resize_affine(width / sd["width"], height / sd["height"]) @ K  # bevkit's half-pixel rule
-        plane_to_global = _sensor_to_global(self.nusc, sd) @ np.linalg.inv(PLANE_FROM_CAMERA)
+        plane_to_global = sensor_to_global(self.nusc, sd) @ np.linalg.inv(PLANE_FROM_CAMERA)
         padded = np.zeros((-(-height // self.pad_multiple) * self.pad_multiple, width, 3), np.uint8)
         padded[:height] = np.asarray(image)
         return {
@@ -151,10 +150,6 @@ class PONDataset(torch.utils.data.Dataset):
             "camera": channel,
         }
 
-    @property
-    def classes(self) -> tuple[str, ...]:
-        return PON_CLASSES
-
 
 def collate_pon(items: list[dict]):
     """Collate :class:`PONDataset` items: ``(Batch, labels [B, 14, X, Y] bool, valid [B, X, Y] bool)``.
@@ -162,18 +157,11 @@ def collate_pon(items: list[dict]):
     The :class:`~bevkit.data.batch.Batch` holds the one-camera rigs (``images [B, 1, 3, H, W]``)
     and no per-task targets: PON's are the multi-class ``labels`` and ``valid``.
     """
-    from bevkit.geometry import Cameras
-
-    from .batch import Batch
+    from .batch import Batch, stack_rigs
 
     if not items:
         raise ValueError("collate_pon got an empty list")
-    images = torch.stack([it["images"] for it in items])
-    cameras = Cameras(
-        intrinsics=torch.stack([it["intrinsics"] for it in items]),
-        cam_to_ego=torch.stack([it["cam_to_ego"] for it in items]),
-        image_hw=tuple(images.shape[-2:]),
-    )
+    images, cameras = stack_rigs(items)
     batch = Batch(
         images=images,
         cameras=cameras,

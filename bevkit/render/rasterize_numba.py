@@ -192,6 +192,17 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                     n_cand[pix] += 1
 
     @njit(cache=True)
+    def chunk_scratch_kernel():
+        """A worker's ``(geo [7, CHUNK], cand [64, CHUNK], n_cand [64], row_limit [TILE])`` for
+        :func:`chunk_candidates_kernel`, shared by the forward and the backward."""
+        return (
+            np.empty((7, CHUNK), np.float64),
+            np.empty((TILE * TILE, CHUNK), np.int32),
+            np.empty(TILE * TILE, np.int64),
+            np.empty(TILE, np.int64),
+        )
+
+    @njit(cache=True)
     def n_tiles_x(width):
         return (width + TILE - 1) // TILE
 
@@ -271,11 +282,8 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         n_tiles = offsets.shape[0] - 1
         C = feats.shape[1]
         for w in prange(workers):
-            scratch = (
-                np.empty((7, CHUNK), np.float64),
-                np.empty((TILE * TILE, CHUNK), np.int32),
-                np.empty(TILE * TILE, np.int64),
-                np.empty(TILE, np.int64),
+            # the chunk's geometry and candidates, then the pixels' sums, T and stop flags
+            scratch = chunk_scratch_kernel() + (
                 np.empty((TILE * TILE, C), feats.dtype),
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.bool_),
@@ -380,11 +388,8 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         n_tiles = offsets.shape[0] - 1
         workers, C = g_feats.shape[0], feats.shape[1]
         for w in prange(workers):
-            scratch = (
-                np.empty((7, CHUNK), np.float64),
-                np.empty((TILE * TILE, CHUNK), np.int32),
-                np.empty(TILE * TILE, np.int64),
-                np.empty(TILE, np.int64),
+            # the chunk's geometry and candidates, the pixels' T and sums behind, the chunk's gradients
+            scratch = chunk_scratch_kernel() + (
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.float64),
                 np.empty((CHUNK, C), g_feats.dtype),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from bevkit.data.pon import PON_CLASSES, PONGrid, _sensor_to_global, pon_targets, to_bev_raster
+from bevkit.data.pon import PON_CLASSES, PONGrid, pon_targets, sensor_to_global, to_bev_raster
 from bevkit.data.pon_dataset import PONDataset
 from bevkit.data.protocol import CAMERAS, DataError
 
@@ -25,7 +25,7 @@ def test_each_camera_of_each_keyframe_is_a_sample_on_pons_grid(world, nusc):
     sd = nusc.get("sample_data", nusc.get("sample", item["sample_token"])["data"][item["camera"]])
     # The camera-plane frame composes back to the devkit's camera pose.
     cam_to_global = item["ego_pose"].numpy() @ item["cam_to_ego"][0].double().numpy()
-    np.testing.assert_allclose(cam_to_global, _sensor_to_global(nusc, sd), atol=1e-6)
+    np.testing.assert_allclose(cam_to_global, sensor_to_global(nusc, sd), atol=1e-6)
     # A point projects to the same place of the resized image as of the original, scaled.
     K0 = np.asarray(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
     p = np.array([1.2, -0.4, 9.0])

@@ -135,13 +135,13 @@ def test_object_masks_equal_the_devkits_camera_frame_boxes(world, nusc):
     from shapely import points
     from shapely.ops import unary_union
 
-    from bevkit.data.pon import _sensor_to_global
+    from bevkit.data.pon import sensor_to_global
 
     x, z = GRID.centres()
     xx, zz = np.meshgrid(x, z)
     checked = 0
     for token in _camera_tokens(nusc):
-        cam_to_global = _sensor_to_global(nusc, nusc.get("sample_data", token))
+        cam_to_global = sensor_to_global(nusc, nusc.get("sample_data", token))
         masks, _ = object_masks(nusc.get_boxes(token), cam_to_global, GRID)
         _, boxes, _ = nusc.get_sample_data(token, box_vis_level=BoxVisibility.NONE)
         for k, name in enumerate(OBJECT_CLASSES):
@@ -165,7 +165,7 @@ def test_object_masks_equal_the_devkits_camera_frame_boxes(world, nusc):
 def test_map_masks_equal_the_devkits_get_map_mask(world, nusc):
     from nuscenes.map_expansion.map_api import NuScenesMap
 
-    from bevkit.data.pon import _sensor_to_global
+    from bevkit.data.pon import sensor_to_global
 
     res, half = 0.25, 80.0
     n = int(2 * half / res)
@@ -175,7 +175,7 @@ def test_map_masks_equal_the_devkits_get_map_mask(world, nusc):
         scene = nusc.get("scene", nusc.get("sample", sd["sample_token"])["scene_token"])
         location = nusc.get("log", scene["log_token"])["location"]
         nusc_map = NuScenesMap(dataroot=str(world.root), map_name=location)
-        cam_to_global = _sensor_to_global(nusc, sd)
+        cam_to_global = sensor_to_global(nusc, sd)
         got = map_masks(nusc_map, cam_to_global, GRID)
         cx, cy = cam_to_global[:2, 3]
         canvas = nusc_map.get_map_mask((cx, cy, 2 * half, 2 * half), 0.0, list(MAP_CLASSES.values()), (n, n))
