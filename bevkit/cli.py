@@ -4,6 +4,7 @@
     bevkit eval checkpoint=PATH [KEY=VALUE ...]
     bevkit compare --tasks vehicle,ped,lane [--transforms lss,simplebev,splat2bev] [--reported]
     bevkit compare --ablation splat2bev
+    bevkit compare --setting pon [--transforms lss,simplebev,splat2bev] [--reported]
     bevkit data synth --out DIR --scenes N --samples M --seed S
     bevkit data show --out FILE.png [data.root=DIR ...]
     bevkit transforms list [--check]
@@ -76,12 +77,21 @@ def _cmd_eval(args) -> int:
     result = evaluation.result
     print(f"bevkit eval: {result['transform']} -> {evaluation.path}")
     for task, by_vis in result["iou"].items():
-        cells = ", ".join(f"{vis} IoU@0.5 {100 * m['iou@0.5']:.1f}" for vis, m in by_vis.items())
+        cells = ", ".join(f"{vis} IoU@0.5 {_percent(m['iou@0.5'])}" for vis, m in by_vis.items())
         print(f"  {task}: {cells}")
+    if result.get("setting") == "pon":
+        from bevkit.eval.tables import pon_mean_iou
+
+        print(f"  mean over the table's 11 classes: IoU@0.5 {_percent(pon_mean_iou(result))}")
     latency = result.get("latency_ms")
     if latency is not None:
         print(f"  latency {float(latency):.1f} ms (median, batch 1) on {result.get('device')}")
     return 0
+
+
+def _percent(value) -> str:
+    """An IoU fraction as a percentage, or ``n/a`` where it is undefined (no positive, no predicted cell)."""
+    return "n/a" if value is None else f"{100 * value:.1f}"
 
 
 def _cmd_compare(args) -> int:
@@ -91,6 +101,7 @@ def _cmd_compare(args) -> int:
         tasks=args.tasks,
         transforms=args.transforms,
         sizes=args.sizes,
+        setting=args.setting,
         preset=args.preset,
         epochs=args.epochs,
         max_steps_per_epoch=args.max_steps_per_epoch,
@@ -270,9 +281,18 @@ def _add_eval(sub) -> None:
 
 def _add_compare(sub) -> None:
     p = sub.add_parser("compare", help="train-or-reuse, evaluate, print the paper's tables")
-    p.add_argument("--tasks", default="vehicle,pedestrian,lane", help="e.g. vehicle,ped,lane")
+    p.add_argument(
+        "--setting",
+        default="surround",
+        choices=["surround", "pon"],
+        help="surround (six cameras; the paper's vehicle/ped/lane tables) or pon (PON's monocular "
+        "multi-class table)",
+    )
+    p.add_argument("--tasks", default=None, help="e.g. vehicle,ped,lane (default: vehicle,pedestrian,lane)")
     p.add_argument("--transforms", default="lss,simplebev,splat2bev", help="registered names or plugins")
-    p.add_argument("--sizes", default="224x480", help="input sizes, e.g. 224x480,448x800")
+    p.add_argument(
+        "--sizes", default=None, help="input sizes, e.g. 224x480,448x800 (default 224x480; pon: 240x320)"
+    )
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="the shared training setup")
     p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
     p.add_argument("--max-steps-per-epoch", type=int, default=None)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
-from bevkit.config import build_config, config_to_dict, parse_tasks
+from bevkit.config import PON_TASK, build_config, config_to_dict, parse_tasks
 from bevkit.data.protocol import STANDARD_INPUT_SIZES, check_tasks
 from bevkit.errors import UserInputError
 
@@ -196,8 +196,17 @@ def _budget(preset: str, epochs: int | None, max_steps_per_epoch: int | None) ->
 
 
 def check_grid_tasks(tasks) -> tuple[str, ...]:
-    """``"vehicle,ped"`` -> ``("vehicle", "pedestrian")``; an unknown task raises naming the valid ones."""
+    """``"vehicle,ped"`` -> ``("vehicle", "pedestrian")``; an unknown task raises naming the valid ones.
+
+    ``"pon"`` (PON's multi-class task, ``setting=pon``) stands alone.
+    """
     parsed = parse_tasks(tasks if isinstance(tasks, str) else list(tasks))
+    if PON_TASK in parsed:
+        if parsed != [PON_TASK]:
+            raise CompareError(
+                f"task {PON_TASK!r} (--setting pon) cannot be mixed with {parsed}; run it alone"
+            )
+        return (PON_TASK,)
     return check_tasks(parsed)
 
 

@@ -20,13 +20,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bevkit.config import build_config, build_dataset, config_to_dict, resolve_data_root
+from bevkit.config import PON_TASK, SETTINGS, build_config, build_dataset, config_to_dict, resolve_data_root
+from bevkit.data.pon import TABLE_CLASSES
 from bevkit.eval.checkpoint import read_checkpoint
 from bevkit.eval.reported import load_reported
 from bevkit.eval.results import (
     ResultError,
     apply_threshold_rule,
     check_threshold_rule,
+    class_task,
     load_result,
     result_budget,
     result_path,
@@ -37,6 +39,7 @@ from bevkit.eval.tables import (
     AblationRow,
     RowSource,
     build_ablation_tables,
+    build_pon_table,
     build_task_table,
     render_all,
     render_terminal,
@@ -139,6 +142,8 @@ def _first_val_sample(cfg, spec: RunSpec) -> dict:
     if len(dataset) == 0:
         raise CompareError(f"validation split {cfg.data.val_split!r} of {root} has no samples")
     sample = dataset[0]
+    if cfg.setting == "pon":  # PON's targets are its 14 classes, always present
+        return sample
     have = set(sample["targets"])
     lacking = [t for t in spec.tasks if t not in have]
     if lacking:
@@ -153,7 +158,8 @@ def _table_notes(spec: RunSpec, cfg, sample: dict) -> dict[str, str]:
     from bevkit.geometry import Cameras
     from bevkit.transforms.registry import get_transform_class
 
-    cameras = Cameras(sample["intrinsics"], sample["cam_to_ego"], image_hw=spec.input_size)
+    # The image as the transform sees it (PON's samples are padded below the input size).
+    cameras = Cameras(sample["intrinsics"], sample["cam_to_ego"], image_hw=tuple(sample["images"].shape[-2:]))
     notes = get_transform_class(spec.transform).table_notes(cfg.transform, cameras, cfg.data.grid)
     return {str(k): str(v) for k, v in notes.items()}
 
@@ -361,7 +367,11 @@ def _write_pictures(
         if r.result is not None and tuple(r.spec.input_size) == tuple(size) and r.spec.label not in seen:
             rows.append((r.spec.label, r.result))
             seen.add(r.spec.label)
-    if rows and len({len(r.spec.tasks) for r in runs}) == 1 and len(runs[0].spec.tasks) == len(tasks):
+    if rows and list(tasks) == [PON_TASK]:
+        title = f"IoU per class in PON's setting at {size[0]}x{size[1]}"
+        classes = [class_task(c) for c in TABLE_CLASSES]
+        files["iou_bars.png"] = plot_iou_bars(rows, classes, out_dir / "iou_bars.png", title=title)
+    elif rows and len({len(r.spec.tasks) for r in runs}) == 1 and len(runs[0].spec.tasks) == len(tasks):
         title = f"IoU per task at {size[0]}x{size[1]}"
         files["iou_bars.png"] = plot_iou_bars(rows, tasks, out_dir / "iou_bars.png", title=title)
         files["iou_vs_latency.png"] = plot_iou_vs_latency(rows, tasks, out_dir / "iou_vs_latency.png")
@@ -484,6 +494,8 @@ def _compare_tables(grid_runs, extra, tasks, sizes, ablation, reported, allow_mi
         return build_ablation_tables(rows, tasks=tasks, size=sizes[0], **guard)
     row_sources = _row_sources(grid_runs, extra, failed)
     reported_rows = load_reported() if reported else None
+    if tasks == [PON_TASK]:
+        return [build_pon_table(row_sources, sizes[0], **guard, reported_rows=reported_rows)]
     tables = []
     for task in tasks:
         paper = PAPER_SIZES if task == "vehicle" else PAPER_SIZES[:1]
@@ -553,11 +565,28 @@ def _compare_specs(
     return build_grid(tasks, transforms, sizes, per_task=per_task, **shared)
 
 
+def _setting_defaults(setting: str, tasks, sizes, preset: str, ablation, overrides) -> tuple:
+    """``(tasks, sizes, overrides)`` of a compare in ``setting``: PON's task, input size and override."""
+    if setting not in SETTINGS:
+        raise CompareError(f"unknown setting {setting!r}; choose one of {', '.join(SETTINGS)}")
+    if any(str(o).split("=", 1)[0].strip().lstrip("+") == "setting" for o in overrides):
+        raise CompareError("compare sets setting= itself for every run; give --setting instead")
+    if setting == "surround":
+        return tasks or "vehicle,pedestrian,lane", sizes or ((224, 480),), tuple(overrides)
+    if ablation:
+        raise CompareError("--ablation runs in the surround setting; drop --setting pon or --ablation")
+    if tasks not in (None, PON_TASK, [PON_TASK]):
+        raise CompareError(f"--setting pon trains PON's 14 classes as one task; drop --tasks {tasks}")
+    size = (600, 800) if preset == "paper" else (240, 320)
+    return PON_TASK, sizes or (size,), ("setting=pon", *overrides)
+
+
 def run_compare(
-    tasks="vehicle,pedestrian,lane",
+    tasks=None,
     transforms=("lss", "simplebev", "splat2bev"),
     *,
-    sizes=((224, 480),),
+    sizes=None,
+    setting: str = "surround",
     preset: str = "cpu",
     epochs: int | None = None,
     max_steps_per_epoch: int | None = None,
@@ -589,6 +618,10 @@ def run_compare(
         tasks, transforms, sizes: the grid (``"vehicle,ped,lane"``, registry names with plugins,
             input sizes); the vehicle table always shows the paper's 224x480 and 448x800 columns,
             "-" (with the reason) where a size was not run. ``transforms`` is ignored with ``ablation``.
+            None: the setting's tasks (vehicle, pedestrian, lane; PON's classes) and size (224x480;
+            240x320 in PON's setting at the CPU preset, its 600x800 at the paper's).
+        setting: ``"surround"`` (the paper's first tables) or ``"pon"`` (its multi-class table in
+            PON's monocular setting: ``setting=pon`` on every run, one table of class columns).
         preset, epochs, max_steps_per_epoch, overrides: the shared setup and ``KEY=VALUE`` items.
         seeds: runs per row (``train.seed=0 .. seeds-1``); cells show ``mean ± std`` (sample std).
         budget: ``"steps"`` (equal optimisation steps) or ``"time=<minutes>"`` (equal training time
@@ -608,6 +641,7 @@ def run_compare(
             :func:`run_grid`.
     """
     t0 = time.time()
+    tasks, sizes, overrides = _setting_defaults(setting, tasks, sizes, preset, ablation, overrides)
     sizes = parse_sizes(sizes)
     budget, threshold_rule = parse_budget(budget), check_threshold_rule(threshold_rule)
     check_budget_options(budget, max_steps_per_epoch, overrides)
@@ -629,6 +663,7 @@ def run_compare(
     command = dict(
         tasks=task_list, transforms=names, ablation=ablation, sizes=[list(s) for s in sizes], **shared
     )
+    command["setting"] = setting
     command.update(overrides=list(overrides), per_task=per_task, **guard)
     command.update(seeds=seeds, budget=budget.setting, threshold_rule=threshold_rule)
     if out_dir is None:

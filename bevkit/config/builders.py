@@ -31,10 +31,12 @@ __all__ = [
     "build_model",
     "build_model_from_dict",
     "build_standin",
+    "pon_split_name",
     "resolve_data_root",
     "resolve_depth_source",
     "resolve_init",
     "select_device",
+    "standin_protocol",
 ]
 
 logger = logging.getLogger(__name__)
@@ -51,10 +53,15 @@ def resolve_data_root(cfg: RunConfig, *, progress: bool = True) -> tuple[str, st
 
     if cfg.data.root is not None:
         return cfg.data.root, detect_version(cfg.data.root, cfg.data.version)
-    from bevkit.data.synthetic import ensure_default_world
-
-    root = ensure_default_world(progress=progress)
+    root = _default_world(cfg.setting, progress)
     return str(root), detect_version(root, cfg.data.version)
+
+
+def _default_world(setting: str, progress: bool) -> Path:
+    """The synthetic world a run without ``data.root`` reads: the demo world, or PON's setting's."""
+    from bevkit.data.synthetic import ensure_default_world, ensure_pon_world
+
+    return Path(ensure_pon_world(progress) if setting == "pon" else ensure_default_world(progress=progress))
 
 
 def resolve_depth_source(cfg: RunConfig, version: str) -> str | None:
@@ -72,13 +79,22 @@ def resolve_depth_source(cfg: RunConfig, version: str) -> str | None:
 
     if not getattr(get_transform_class(cfg.transform_name), "wants_reference_depth", False):
         return None
-    return "exact" if version == SYNTHETIC_VERSION else "lidar"
+    if version == SYNTHETIC_VERSION:
+        return "exact"
+    # PON's samples have no lidar depth maps yet (docs/protocol.md): none unless asked for.
+    return None if cfg.setting == "pon" else "lidar"
 
 
 def build_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version: str):
-    """The :class:`~bevkit.data.NuScenesBEVDataset` of ``split``; augmented only when ``train``."""
+    """The :class:`~bevkit.data.NuScenesBEVDataset` of ``split``; augmented only when ``train``.
+
+    In ``setting=pon``: the :class:`~bevkit.data.pon_dataset.PONDataset` of ``split`` (see
+    :func:`pon_split_name` for PON's split names on a synthetic world).
+    """
     from bevkit.data import NuScenesBEVDataset
 
+    if cfg.setting == "pon":
+        return _pon_dataset(cfg, split, train=train, root=root, version=version)
     return NuScenesBEVDataset(
         root=root,
         version=version,
@@ -90,6 +106,42 @@ def build_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version
         depth_source=resolve_depth_source(cfg, version),
         cache_dir=cfg.data.cache_dir,
         max_samples=cfg.data.max_train_samples if train else cfg.data.max_val_samples,
+    )
+
+
+def pon_split_name(split: str, version: str) -> str:
+    """PON's ``pon_train`` / ``pon_val`` on nuScenes; on a synthetic world its own ``train`` / ``val``.
+
+    A synthetic world's scenes are not nuScenes scenes, so PON's scene lists cannot select them;
+    its own disjoint train and val splits stand in for PON's (docs/protocol.md).
+    """
+    from bevkit.data.synthetic import SYNTHETIC_VERSION
+
+    if version == SYNTHETIC_VERSION and split in ("pon_train", "pon_val"):
+        return split[len("pon_") :]
+    return split
+
+
+def _pon_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version: str):
+    from bevkit.data.pon_dataset import PONDataset
+    from bevkit.data.synthetic import SYNTHETIC_VERSION
+
+    depth = resolve_depth_source(cfg, version)
+    if depth == "lidar":
+        raise ConfigError(
+            "data.depth_source=lidar is not available in setting=pon yet; give data.depth_source=none "
+            "(or dir:<path> of depth maps)"
+        )
+    return PONDataset(
+        root,
+        version,
+        pon_split_name(split, version),
+        input_size=cfg.data.protocol.input_size,
+        depth_source=depth,
+        cache_dir=cfg.data.cache_dir,
+        max_samples=cfg.data.max_train_samples if train else cfg.data.max_val_samples,
+        # Targets are a pure function of the data: cached on disk where the data is bevkit's own.
+        cache_targets=version == SYNTHETIC_VERSION or cfg.data.cache_dir is not None,
     )
 
 
@@ -120,18 +172,23 @@ class ModelInit:
 class _RunWorld:
     """The data a run reads, looked at only as far as a resolution needs (the root on demand)."""
 
-    def __init__(self, data_root: str | None, root: str | Path | None = None, progress: bool = True):
+    def __init__(
+        self,
+        data_root: str | None,
+        root: str | Path | None = None,
+        progress: bool = True,
+        setting: str = "surround",
+    ):
         self.data_root = data_root
         self._root = Path(root) if root is not None else (Path(data_root) if data_root else None)
         self.progress = progress
+        self.setting = setting
 
     @functools.cached_property
     def root(self) -> Path:
         if self._root is not None:
             return self._root
-        from bevkit.data.synthetic import ensure_default_world
-
-        return Path(ensure_default_world(progress=self.progress))
+        return _default_world(self.setting, self.progress)
 
     @functools.cached_property
     def config(self):
@@ -142,10 +199,11 @@ class _RunWorld:
 
     @property
     def is_demo(self) -> bool:
-        """Whether the run reads the default demo world (no ``data.root``, and the demo world is there)."""
-        from bevkit.data.synthetic import world_is_current
+        """Whether the run reads its setting's default world (no ``data.root``, and that world is there)."""
+        from bevkit.data.synthetic import DEFAULT_WORLD, PON_WORLD, world_is_current
 
-        return self.data_root is None and world_is_current(self.root)
+        world = PON_WORLD if self.setting == "pon" else DEFAULT_WORLD
+        return self.data_root is None and world_is_current(self.root, world)
 
 
 def _wants_standin(key: str, value: str | None, world: _RunWorld) -> bool:
@@ -210,6 +268,18 @@ def _resolve_transform_weights(
     return (dataclasses.replace(config, **changes) if changes else config), record
 
 
+def standin_protocol(cfg: RunConfig):
+    """The image pipeline the run's stand-ins are pre-trained under (part of their cache key).
+
+    The run's protocol in the surround setting. In ``setting=pon``, the surround default
+    (224 x 480 crops at 0.6x): PON resizes whole images, which a crop-based pre-training cannot
+    follow, and a convolutional backbone takes any size (docs/pretraining.md).
+    """
+    from bevkit.data.protocol import Protocol
+
+    return Protocol() if cfg.setting == "pon" else cfg.data.protocol
+
+
 def resolve_init(
     cfg: RunConfig, *, root: str | Path | None = None, backbone: bool = True, progress: bool = True
 ) -> ModelInit:
@@ -228,7 +298,7 @@ def resolve_init(
         backbone: False skips the backbone (a checkpoint about to be loaded holds its weights).
         progress: tqdm bars while a stand-in is built.
     """
-    world = _RunWorld(cfg.data.root, root, progress)
+    world = _RunWorld(cfg.data.root, root, progress, cfg.setting)
     b = cfg.model.backbone
     record: dict[str, str] = {}
     weights = None
@@ -240,12 +310,18 @@ def resolve_init(
 
             spec = BackboneSpec(b.name, b.out_channels, b.stride)
             device = select_device(cfg.train.device)
-            built = ensure_pretrained(spec, world.config, cfg.data.protocol, progress=progress, device=device)
+            protocol = standin_protocol(cfg)
+            built = ensure_pretrained(spec, world.config, protocol, progress=progress, device=device)
             weights, record["model.backbone"] = str(built.path), built.label
         else:
             record["model.backbone"] = "random"
     transform_config, transform_record = _resolve_transform_weights(
-        cfg.transform_name, cfg.transform, world, cfg.data.protocol, progress, select_device(cfg.train.device)
+        cfg.transform_name,
+        cfg.transform,
+        world,
+        standin_protocol(cfg),
+        progress,
+        select_device(cfg.train.device),
     )
     return ModelInit(weights, transform_config, {**record, **transform_record})
 
@@ -261,7 +337,7 @@ def build_standin(cfg: RunConfig, kind: str, *, progress: bool = True):
     from bevkit.pretrain import BackboneSpec, ensure_pretrained
     from bevkit.transforms.registry import get_transform_class
 
-    world = _RunWorld(cfg.data.root, progress=progress)
+    world = _RunWorld(cfg.data.root, progress=progress, setting=cfg.setting)
     if world.config is None:
         raise ConfigError(
             f"stand-ins are pre-trained on a bevkit synthetic world, but {world.root} is not one; "
@@ -281,7 +357,7 @@ def build_standin(cfg: RunConfig, kind: str, *, progress: bool = True):
     else:
         raise ConfigError(f"unknown stand-in kind {kind!r}; choose backbone or teacher")
     device = select_device(cfg.train.device)
-    return ensure_pretrained(spec, world.config, cfg.data.protocol, progress=progress, device=device)
+    return ensure_pretrained(spec, world.config, standin_protocol(cfg), progress=progress, device=device)
 
 
 # ----------------------------------------------------------------------------- models
@@ -312,9 +388,18 @@ def build_model(
         feature_stride=cfg.model.backbone.stride,
         bev_width=cfg.model.bev_encoder.width,
         head_channels=cfg.model.heads.hidden_channels,
-        tasks=tasks or cfg.tasks,
+        **_head_kwargs(cfg.setting, tasks or cfg.tasks),
         grid=cfg.data.grid,
     )
+
+
+def _head_kwargs(setting: str, tasks: list[str]) -> dict:
+    """Per-task heads in the surround setting; PON's one multi-label head over its 14 classes."""
+    if setting != "pon":
+        return {"tasks": tasks}
+    from bevkit.data.pon import PON_CLASSES, PON_PRIORS
+
+    return {"classes": PON_CLASSES, "class_priors": PON_PRIORS}
 
 
 def build_model_from_dict(config: dict, tasks=None) -> torch.nn.Module:
@@ -330,11 +415,13 @@ def build_model_from_dict(config: dict, tasks=None) -> torch.nn.Module:
     model = nest_model_section(config["model"])
     grid = config["data"]["grid"]
     data = config["data"]
+    setting = config.get("setting", "surround")
+    protocol = Protocol.from_dict(dict(data["protocol"])) if data.get("protocol") else Protocol()
     transform_config, _ = _resolve_transform_weights(
         config["transform_name"],
         config.get("transform") or None,
-        _RunWorld(data.get("root")),
-        Protocol.from_dict(dict(data["protocol"])) if data.get("protocol") else Protocol(),
+        _RunWorld(data.get("root"), setting=setting),
+        Protocol() if setting == "pon" else protocol,
         progress=True,
     )
     return build_bev_model(
@@ -346,7 +433,7 @@ def build_model_from_dict(config: dict, tasks=None) -> torch.nn.Module:
         feature_stride=model["backbone"]["stride"],
         bev_width=model["bev_encoder"]["width"],
         head_channels=model["heads"].get("hidden_channels"),
-        tasks=parse_tasks(tasks or config["task"]),
+        **_head_kwargs(setting, parse_tasks(tasks or config["task"])),
         grid=BEVGrid(
             x_bounds=tuple(grid["x_bounds"]),
             y_bounds=tuple(grid["y_bounds"]),

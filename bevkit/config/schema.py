@@ -41,6 +41,9 @@ __all__ = [
     "TrainConfig",
     "RunConfig",
     "PRESETS",
+    "SETTINGS",
+    "PON_TASK",
+    "setting_items",
     "TASK_ALIASES",
     "parse_tasks",
     "build_config",
@@ -201,13 +204,19 @@ class LossConfig:
     offset: float = 0.1
     focal_gamma: float = 2.0
     focal_alpha: float = -1.0  # negative: no alpha weighting
+    # PON's setting (setting=pon): "pon_bce" (PON's class-balanced BCE, its default) or "focal"
+    # (a sigmoid focal loss per class, with focal_gamma and focal_alpha); bevkit.losses.multiclass.
+    multiclass: str = "pon_bce"
 
 
 @dataclass
 class RunConfig:
     transform_name: str = "lss"
     preset: str = "cpu"
-    task: str = "vehicle"  # comma-separated; aliases: ped -> pedestrian
+    # "surround" (six cameras, the ego-frame grid, per-task heads: the Splat2BEV paper's first
+    # table) or "pon" (PON's monocular multi-class setting, its second table; docs/protocol.md).
+    setting: str = "surround"
+    task: str = "vehicle"  # comma-separated; aliases: ped -> pedestrian; "pon" in setting=pon
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -237,6 +246,41 @@ PRESETS: dict[str, list[str]] = {
 }
 
 
+#: ``setting`` values (docs/protocol.md).
+SETTINGS = ("surround", "pon")
+#: The one task of ``setting=pon``: PON's 14 classes through one multi-label head.
+PON_TASK = "pon"
+
+
+def setting_items(setting: str, preset: str) -> list[str]:
+    """The overrides a setting applies under the user's (after the preset): PON's grid, input, splits.
+
+    PON's setting: the camera-plane grid of :class:`bevkit.data.pon.PONGrid`, PON's splits (on a
+    synthetic world, its own train and val stand in for them), no augmentation (PON trains
+    without), and the input size: PON's 600 x 800 under ``preset=paper``, 240 x 320 (the same
+    aspect at 0.4x) under ``preset=cpu``.
+    """
+    if setting not in SETTINGS:
+        raise ConfigError(f"unknown setting {setting!r}; choose one of {', '.join(SETTINGS)}")
+    if setting == "surround":
+        return []
+    from bevkit.data.pon import PONGrid
+
+    g = PONGrid().as_bev_grid()
+    size = "[600,800]" if preset == "paper" else "[240,320]"
+    return [
+        f"task={PON_TASK}",
+        f"data.grid.x_bounds=[{g.x_bounds[0]},{g.x_bounds[1]}]",
+        f"data.grid.y_bounds=[{g.y_bounds[0]},{g.y_bounds[1]}]",
+        f"data.grid.resolution={g.resolution}",
+        f"data.grid.z_bounds=[{g.z_bounds[0]},{g.z_bounds[1]}]",
+        f"data.protocol.input_size={size}",
+        "data.train_split=pon_train",
+        "data.val_split=pon_val",
+        "data.augment=false",
+    ]
+
+
 def parse_tasks(spec: str | list[str]) -> list[str]:
     """``"vehicle,ped"`` -> ``["vehicle", "pedestrian"]``; order kept, duplicates dropped."""
     items = spec.split(",") if isinstance(spec, str) else list(spec)
@@ -250,8 +294,8 @@ def parse_tasks(spec: str | list[str]) -> list[str]:
     return out
 
 
-def _split_overrides(overrides: list[str]) -> tuple[str | None, str | None, list[str]]:
-    transform = preset = None
+def _split_overrides(overrides: list[str]) -> tuple[str | None, str | None, str | None, list[str]]:
+    transform = preset = setting = None
     rest = []
     for item in overrides:
         if "=" not in item:
@@ -264,9 +308,11 @@ def _split_overrides(overrides: list[str]) -> tuple[str | None, str | None, list
             transform = value.strip()
         elif key == "preset":
             preset = value.strip()
+        elif key == "setting":
+            setting = value.strip()
         else:
             rest.append(f"{key}={value}")
-    return transform, preset, rest
+    return transform, preset, setting, rest
 
 
 def _valid_keys(node, prefix: str = "") -> list[str]:
@@ -288,8 +334,9 @@ def build_config(overrides: list[str] | None = None, transform_config_cls: type 
     looked up in the registry from ``transform=NAME``.
     """
     overrides = list(overrides or [])
-    transform, preset, rest = _split_overrides(overrides)
+    transform, preset, setting, rest = _split_overrides(overrides)
     preset = preset or "cpu"
+    setting = setting or "surround"
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
     preset_items = [o for o in PRESETS[preset] if not o.startswith("transform=")]
@@ -299,12 +346,13 @@ def build_config(overrides: list[str] | None = None, transform_config_cls: type 
 
         transform_config_cls = get_transform_class(transform).Config
 
-    base = OmegaConf.structured(RunConfig(transform_name=transform, preset=preset))
+    base = OmegaConf.structured(RunConfig(transform_name=transform, preset=preset, setting=setting))
     base.transform = OmegaConf.structured(transform_config_cls)
     OmegaConf.set_struct(base, True)
     preset_items += _transform_preset_items(transform, preset, transform_config_cls)
     merged = base
-    for source, items in (("preset " + preset, preset_items), ("override", rest)):
+    sources = (("preset " + preset, preset_items), ("setting " + setting, setting_items(setting, preset)))
+    for source, items in (*sources, ("override", rest)):
         for item in items:
             merged = _merge_one(merged, item, source)
     cfg = OmegaConf.to_object(merged)
@@ -316,7 +364,15 @@ def _validate(cfg: RunConfig) -> None:
     """Every check that needs no data or model, so that a bad run fails before it writes anything."""
     from bevkit.data.protocol import check_tasks
 
-    check_tasks(parse_tasks(cfg.task))
+    tasks = parse_tasks(cfg.task)
+    if cfg.setting == "pon" or PON_TASK in tasks:
+        if cfg.setting != "pon" or tasks != [PON_TASK]:
+            raise ConfigError(
+                f"task={cfg.task} with setting={cfg.setting}: PON's multi-class task is setting=pon's "
+                "only task; give setting=pon alone, or a surround task (vehicle, pedestrian, lane)"
+            )
+    else:
+        check_tasks(tasks)
     if cfg.train.stages is not None:
         cfg.train.stages = list(cfg.train.stages)
     cfg.data.protocol.validate()
@@ -326,6 +382,9 @@ def _validate(cfg: RunConfig) -> None:
             raise ConfigError(f"train.{key}={getattr(cfg.train, key)} must be at least 1")
     if cfg.train.pictures_every < 0:
         raise ConfigError(f"train.pictures_every={cfg.train.pictures_every}: give a step count, or 0 for off")
+    for key, choices in (("multiclass", ("pon_bce", "focal")),):
+        if getattr(cfg.loss, key) not in choices:
+            raise ConfigError(f"loss.{key}={getattr(cfg.loss, key)!r}; choose one of {', '.join(choices)}")
     for key, choices in (
         ("optimizer", ("adamw", "sgd")),
         ("schedule", ("onecycle", "cosine", "constant")),
@@ -421,5 +480,7 @@ def config_fingerprint(cfg: RunConfig | dict) -> str:
     core = {k: d.get(k) for k in _MODEL_DEFINING}
     core["model"] = flat_model_section(d.get("model") or {})
     core["grid"] = d.get("data", {}).get("grid")
+    if d.get("setting", "surround") != "surround":  # hashed only off its default: old keys stay
+        core["setting"] = d["setting"]
     blob = json.dumps(core, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:12]

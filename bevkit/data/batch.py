@@ -8,7 +8,7 @@ import torch
 
 from bevkit.geometry import Cameras
 
-__all__ = ["TaskTargets", "Batch", "collate_samples", "stack_rigs"]
+__all__ = ["TaskTargets", "ClassTargets", "Batch", "collate_samples", "stack_rigs"]
 
 
 @dataclass
@@ -36,6 +36,25 @@ class TaskTargets:
 
 
 @dataclass
+class ClassTargets:
+    """Multi-label targets of PON's setting (``bevkit.data.pon``) on the grid.
+
+    Attributes:
+        labels: ``[B, K, X, Y]`` bool, one mask per class in the dataset's class order.
+        valid: ``[B, X, Y]`` bool, cells that count for every class (in the image, seen by the lidar).
+    """
+
+    labels: torch.Tensor
+    valid: torch.Tensor
+
+    def to(self, device) -> ClassTargets:
+        return ClassTargets(self.labels.to(device), self.valid.to(device))
+
+    def index(self, keep: list[int]) -> ClassTargets:
+        return ClassTargets(self.labels[keep], self.valid[keep])
+
+
+@dataclass
 class Batch:
     """A collated batch.
 
@@ -46,7 +65,11 @@ class Batch:
         targets: task name -> :class:`TaskTargets`.
         depth: optional ``[B, N, 1, H, W]`` reference z-depth in metres.
         depth_valid: optional ``[B, N, 1, H, W]`` bool.
-        sample_tokens: nuScenes sample tokens, one per batch item.
+        sample_tokens: nuScenes sample tokens, one per batch item (in PON's setting, several
+            items share one: its cameras are samples of their own; see ``item_keys``).
+        classes: PON's multi-class targets (:class:`ClassTargets`), None in the surround setting.
+        item_keys: a unique key per item (``"<sample token>/<camera>"`` in PON's setting);
+            empty: the sample tokens are unique.
     """
 
     images: torch.Tensor
@@ -56,6 +79,8 @@ class Batch:
     depth: torch.Tensor | None = None
     depth_valid: torch.Tensor | None = None
     sample_tokens: list[str] = field(default_factory=list)
+    classes: ClassTargets | None = None
+    item_keys: list[str] = field(default_factory=list)
 
     @property
     def batch_size(self) -> int:
@@ -73,7 +98,13 @@ class Batch:
             targets={k: v.to(device) for k, v in self.targets.items()},
             depth=mv(self.depth),
             depth_valid=mv(self.depth_valid),
+            classes=None if self.classes is None else self.classes.to(device),
         )
+
+    @property
+    def keys(self) -> list[str]:
+        """One unique key per item: ``item_keys`` where set, else the sample tokens."""
+        return self.item_keys or self.sample_tokens
 
 
 def stack_rigs(samples: list[dict]) -> tuple[torch.Tensor, Cameras]:

@@ -13,6 +13,7 @@ change): a departure from PON, whose FPN takes any size.
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,9 @@ import torch
 from PIL import Image
 
 from bevkit.geometry import resize_affine
+from bevkit.io import atomic_write
 
+from .depth import ReferenceDepth
 from .nuscenes_dataset import _check_root_and_version, resolve_split
 from .pon import (
     PLANE_FROM_CAMERA,
@@ -32,10 +35,12 @@ from .pon import (
 )
 from .protocol import CAMERAS, DataError
 
-__all__ = ["PONDataset", "PON_INPUT_SIZE", "collate_pon"]
+__all__ = ["PONDataset", "PON_INPUT_SIZE", "PON_TARGETS_VERSION", "collate_pon"]
 
 #: PON's input ``(height, width)`` (``img_size: [800, 600]`` in its configs, width first).
 PON_INPUT_SIZE = (600, 800)
+#: Bumped whenever :func:`~bevkit.data.pon.pon_targets` changes its output: part of the cache key.
+PON_TARGETS_VERSION = 1
 
 
 class PONDataset(torch.utils.data.Dataset):
@@ -54,6 +59,13 @@ class PONDataset(torch.utils.data.Dataset):
         grid: PON's grid.
         input_size: ``(height, width)`` the images are resized to.
         pad_multiple: black rows added at the bottom up to a multiple of this (1: none).
+        depth_source: None, or a file-based reference depth (``"exact"``, ``"dir:<path>"``; see
+            :class:`~bevkit.data.depth.ReferenceDepth`), resized like the image: ``depth [1, 1, H, W]``
+            and ``depth_valid`` are added to each item.
+        max_samples: keep the first N items (evenly spaced over the split, so every scene counts).
+        cache_targets: keep each item's targets in a cache file (they cost a lidar ray cast):
+            ``<cache_dir>/<version>/<root identity>/pon-<grid>-v<PON_TARGETS_VERSION>/<token>.npz``.
+        cache_dir: the cache root; None for :func:`~bevkit.data.cache.default_cache_dir`.
     """
 
     def __init__(
@@ -65,6 +77,10 @@ class PONDataset(torch.utils.data.Dataset):
         grid: PONGrid = PONGrid(),  # noqa: B008 - frozen dataclass
         input_size: tuple[int, int] = PON_INPUT_SIZE,
         pad_multiple: int = 32,
+        depth_source: str | None = None,
+        max_samples: int | None = None,
+        cache_targets: bool = False,
+        cache_dir=None,
     ) -> None:
         self.root, self.version, self.split = Path(root).expanduser(), str(version), str(split)
         self.grid, self.input_size, self.cameras = grid, tuple(int(v) for v in input_size), tuple(cameras)
@@ -76,6 +92,7 @@ class PONDataset(torch.utils.data.Dataset):
         scenes = set(resolve_split(self.root, self.version, self.split, [s["name"] for s in self.nusc.scene]))
         self.items: list[tuple[str, str]] = []
         self._location: dict[str, str] = {}
+        self._location_scene: dict[str, str] = {}  # sample token -> scene name
         for scene in self.nusc.scene:
             if scene["name"] not in scenes:
                 continue
@@ -87,8 +104,31 @@ class PONDataset(torch.utils.data.Dataset):
                     raise DataError(f"sample {token} has no {', '.join(missing)}; pass cameras= the rig has")
                 self.items += [(token, channel) for channel in self.cameras]
                 self._location[token] = self.nusc.get("log", scene["log_token"])["location"]
+                self._location_scene[token] = scene["name"]
                 token = sample["next"]
+        if max_samples is not None and 0 < max_samples < len(self.items):
+            picks = np.linspace(0, len(self.items) - 1, max_samples).round().astype(int)
+            self.items = [self.items[i] for i in picks]
         self._maps: dict = {}
+        self.depth = ReferenceDepth(depth_source, self.root) if depth_source else None
+        if self.depth is not None and self.depth.kind == "lidar":
+            raise DataError(
+                "PONDataset reads file-based depth only (exact, dir:<path>); give depth_source=None for lidar"
+            )
+        self.target_dir = self._target_dir(cache_dir) if cache_targets else None
+
+    def _target_dir(self, cache_dir) -> Path:
+        """The folder of this data's and grid's cached targets (see the class docstring)."""
+        import hashlib
+        import json
+
+        from .cache import default_cache_dir
+        from .roots import data_root_identity
+
+        blob = json.dumps(self.grid.as_dict(), sort_keys=True, default=str).encode()
+        key = f"pon-{hashlib.sha1(blob).hexdigest()[:8]}-v{PON_TARGETS_VERSION}"
+        base = default_cache_dir(self.root) if cache_dir is None else Path(cache_dir).expanduser()
+        return base / self.version / data_root_identity(self.root, self.version) / key
 
     def __len__(self) -> int:
         return len(self.items)
@@ -107,6 +147,25 @@ class PONDataset(torch.utils.data.Dataset):
                     f"({type(err).__name__}: {err}); check its tables or regenerate it"
                 ) from None
         return self._nusc
+
+    def identity(self) -> dict:
+        """What this dataset is, for results: version, split, size, a hash of the items, grid, cameras."""
+        import hashlib
+
+        digest = hashlib.sha1("\n".join(f"{t}/{c}" for t, c in self.items).encode()).hexdigest()[:12]
+        return {
+            "version": self.version,
+            "split": self.split,
+            "num_samples": len(self),
+            "num_scenes": len({self._location_scene.get(t) for t, _ in self.items}),
+            "samples_hash": digest,
+            "setting": "pon",
+            "cameras": list(self.cameras),
+            "input_size": list(self.input_size),
+            "pad_multiple": self.pad_multiple,
+            "grid": self.grid.as_dict(),
+            "targets_version": PON_TARGETS_VERSION,
+        }
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -127,11 +186,30 @@ class PONDataset(torch.utils.data.Dataset):
             )
         return self._maps[location]
 
+    def targets(self, sample_token: str, sd: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``(labels [14, X, Y], valid [X, Y])`` bool on the bevkit raster, from the cache where present."""
+        path = None if self.target_dir is None else self.target_dir / f"{sd['token']}.npz"
+        if path is not None and path.is_file():
+            try:
+                with np.load(path) as npz:
+                    shape = tuple(npz["shape"])
+                    bits = np.unpackbits(npz["bits"])[: int(np.prod(shape))].reshape(shape).astype(bool)
+                return bits[:-1], bits[-1]
+            except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError):
+                pass  # a damaged file is recomputed and replaced
+        nusc_map, polygons = self._map(self._location[sample_token])
+        t = pon_targets(self.nusc, nusc_map, sd["token"], self.grid, polygons)
+        labels, valid = to_bev_raster(t.masks), to_bev_raster(t.valid)
+        if path is not None:
+            stacked = np.concatenate([labels, valid[None]])
+            with atomic_write(path, "wb") as fh:
+                np.savez_compressed(fh, bits=np.packbits(stacked), shape=np.asarray(stacked.shape))
+        return labels, valid
+
     def __getitem__(self, index: int) -> dict:
         sample_token, channel = self.items[index]
         sd = self.nusc.get("sample_data", self.nusc.get("sample", sample_token)["data"][channel])
-        nusc_map, polygons = self._map(self._location[sample_token])
-        targets = pon_targets(self.nusc, nusc_map, sd["token"], self.grid, polygons)
+        labels, valid = self.targets(sample_token, sd)
         height, width = self.input_size
         image = Image.open(self.root / sd["filename"]).convert("RGB").resize((width, height), Image.BILINEAR)
         K = np.asarray(self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
@@ -139,34 +217,50 @@ class PONDataset(torch.utils.data.Dataset):
         plane_to_global = sensor_to_global(self.nusc, sd) @ np.linalg.inv(PLANE_FROM_CAMERA)
         padded = np.zeros((-(-height // self.pad_multiple) * self.pad_multiple, width, 3), np.uint8)
         padded[:height] = np.asarray(image)
-        return {
+        item = {
             "images": torch.from_numpy(padded.transpose(2, 0, 1).copy()).float().div_(255)[None],
             "intrinsics": torch.from_numpy(K).float()[None],
             "cam_to_ego": torch.from_numpy(PLANE_FROM_CAMERA).float()[None],
             "ego_pose": torch.from_numpy(plane_to_global),
-            "labels": torch.from_numpy(to_bev_raster(targets.masks)),
-            "valid": torch.from_numpy(to_bev_raster(targets.valid)),
+            "labels": torch.from_numpy(np.ascontiguousarray(labels)),
+            "valid": torch.from_numpy(np.ascontiguousarray(valid)),
             "sample_token": sample_token,
             "camera": channel,
         }
+        if self.depth is not None:
+            depth = np.zeros(padded.shape[:2], np.float32)
+            source_hw = (int(sd["height"]), int(sd["width"]))
+            A = resize_affine(width / sd["width"], height / sd["height"])
+            path = self.depth.depth_file(channel, sd["filename"])
+            depth[:height] = self.depth.from_file(path, source_hw, A, (height, width), sample_token)
+            item["depth"] = torch.from_numpy(depth)[None, None]
+            item["depth_valid"] = item["depth"] > 0
+        return item
 
 
 def collate_pon(items: list[dict]):
-    """Collate :class:`PONDataset` items: ``(Batch, labels [B, 14, X, Y] bool, valid [B, X, Y] bool)``.
-
-    The :class:`~bevkit.data.batch.Batch` holds the one-camera rigs (``images [B, 1, 3, H, W]``)
-    and no per-task targets: PON's are the multi-class ``labels`` and ``valid``.
+    """Collate :class:`PONDataset` items into a :class:`~bevkit.data.batch.Batch` of one-camera rigs
+    (``images [B, 1, 3, H, W]``) whose ``classes`` holds ``labels [B, 14, X, Y]`` and ``valid [B, X, Y]``.
     """
-    from .batch import Batch, stack_rigs
+    from .batch import Batch, ClassTargets, stack_rigs
 
     if not items:
         raise ValueError("collate_pon got an empty list")
     images, cameras = stack_rigs(items)
-    batch = Batch(
+    depth = depth_valid = None
+    if items[0].get("depth") is not None:
+        depth = torch.stack([it["depth"] for it in items])
+        depth_valid = torch.stack([it["depth_valid"] for it in items])
+    return Batch(
         images=images,
         cameras=cameras,
         ego_pose=torch.stack([it["ego_pose"] for it in items]),
         targets={},
+        depth=depth,
+        depth_valid=depth_valid,
         sample_tokens=[it["sample_token"] for it in items],
+        classes=ClassTargets(
+            torch.stack([it["labels"] for it in items]), torch.stack([it["valid"] for it in items])
+        ),
+        item_keys=[f"{it['sample_token']}/{it['camera']}" for it in items],
     )
-    return batch, torch.stack([it["labels"] for it in items]), torch.stack([it["valid"] for it in items])

@@ -109,7 +109,8 @@ def config_from_checkpoint(saved: dict, overrides=()) -> RunConfig:
     overrides = list(overrides or ())
     _check_eval_overrides(overrides)
     d = dict(saved)
-    items = [f"transform={d.pop('transform_name')}", f"preset={d.pop('preset', 'cpu')}", *_dotlist(d)]
+    head = [f"transform={d.pop('transform_name')}", f"preset={d.pop('preset', 'cpu')}"]
+    items = [*head, f"setting={d.pop('setting', 'surround')}", *_dotlist(d)]
     try:
         cfg = build_config(items + overrides)
     except ConfigError as e:

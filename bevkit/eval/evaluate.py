@@ -40,18 +40,22 @@ from bevkit.config import (
     select_device,
 )
 from bevkit.data.batch import collate_samples
+from bevkit.data.pon import PON_CLASSES
+from bevkit.data.pon_dataset import collate_pon
 from bevkit.data.protocol import Protocol
 
 from .checkpoint import EvalError, config_from_checkpoint, read_checkpoint, split_checkpoint_override
 from .cost import count_parameters, device_name, machine_info, measure_latency, measure_peak_memory
-from .metrics import BEVIoU
+from .metrics import BEVIoU, MultiClassIoU, threshold_key
 from .plots import save_preview
 from .results import (
+    PON_ENTRY,
     RESULT_SCHEMA,
     THRESHOLD_RULES,
     apply_threshold_rule,
     check_threshold_rule,
     checkpoint_tag,
+    class_task,
     code_version,
     result_path,
     run_key,
@@ -179,6 +183,8 @@ def _validation_data(cfg: RunConfig, progress: bool):
     dataset = build_dataset(no_depth, cfg.data.val_split, train=False, root=root, version=version)
     if len(dataset) == 0:
         raise EvalError(f"split {cfg.data.val_split!r} of {root} has no samples; choose data.val_split")
+    if cfg.setting == "pon":
+        return dataset, root
     lacking = [t for t in cfg.tasks if t not in dataset[0]["targets"]]
     if lacking:
         raise EvalError(
@@ -188,21 +194,14 @@ def _validation_data(cfg: RunConfig, progress: bool):
     return dataset, root
 
 
-def _accumulate(run: _Run, dataset, thresholds, preview: _Preview, progress: bool) -> dict[int, BEVIoU]:
-    """One pass over the split: a metric per visibility setting, and the preview samples."""
-    cfg, tasks = run.cfg, run.cfg.tasks
-    visibilities = sorted({1, 2, int(cfg.data.protocol.min_visibility)})
-    metrics = {v: BEVIoU(tasks, thresholds=thresholds).to(run.device) for v in visibilities}
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=cfg.data.batch_size,
-        shuffle=False,
-        num_workers=cfg.data.num_workers,
-        collate_fn=collate_samples,
-    )
+def _collate(cfg: RunConfig):
+    return collate_pon if cfg.setting == "pon" else collate_samples
+
+
+def _progress(cfg: RunConfig, dataset, progress: bool):
     from tqdm.auto import tqdm
 
-    bar = tqdm(
+    return tqdm(
         total=len(dataset),
         desc=f"eval {cfg.transform_name}",
         unit="sample",
@@ -211,8 +210,25 @@ def _accumulate(run: _Run, dataset, thresholds, preview: _Preview, progress: boo
         leave=False,
         disable=not progress,
     )
-    with bar, torch.inference_mode():
-        for batch in loader:
+
+
+def _val_loader(cfg: RunConfig, dataset):
+    return torch.utils.data.DataLoader(
+        dataset,
+        batch_size=cfg.data.batch_size,
+        shuffle=False,
+        num_workers=cfg.data.num_workers,
+        collate_fn=_collate(cfg),
+    )
+
+
+def _accumulate(run: _Run, dataset, thresholds, preview: _Preview, progress: bool) -> dict[int, BEVIoU]:
+    """One pass over the split: a metric per visibility setting, and the preview samples."""
+    cfg, tasks = run.cfg, run.cfg.tasks
+    visibilities = sorted({1, 2, int(cfg.data.protocol.min_visibility)})
+    metrics = {v: BEVIoU(tasks, thresholds=thresholds).to(run.device) for v in visibilities}
+    with _progress(cfg, dataset, progress) as bar, torch.inference_mode():
+        for batch in _val_loader(cfg, dataset):
             batch = batch.to(run.device)
             out = run.model(batch)
             preds = {t: {"seg": out.preds[t]["seg"].float()} for t in tasks}
@@ -222,6 +238,50 @@ def _accumulate(run: _Run, dataset, thresholds, preview: _Preview, progress: boo
             preview.add(batch, preds)
             bar.update(batch.batch_size)
     return metrics
+
+
+def _accumulate_classes(run: _Run, dataset, thresholds, progress: bool) -> dict[float, MultiClassIoU]:
+    """PON's setting: one pass over the split, a :class:`MultiClassIoU` per threshold."""
+    cfg = run.cfg
+    metrics = {t: MultiClassIoU(PON_CLASSES, threshold=t).to(run.device) for t in thresholds}
+    with _progress(cfg, dataset, progress) as bar, torch.inference_mode():
+        for batch in _val_loader(cfg, dataset):
+            batch = batch.to(run.device)
+            logits = run.model(batch).preds["classes"]["seg"].float()
+            for metric in metrics.values():
+                metric.update(logits, batch.classes.labels, batch.classes.valid)
+            bar.update(batch.batch_size)
+    return metrics
+
+
+def _class_entries(metrics: dict[float, MultiClassIoU]) -> tuple[dict, dict]:
+    """``iou["pon/<class>"]["valid=lidar"]`` for each of PON's 14 classes, and the TP/FP/FN counts."""
+    iou, counts = {}, {}
+    for k, name in enumerate(PON_CLASSES):
+        tally = {
+            threshold_key(t): {"tp": int(m.tp[k]), "fp": int(m.fp[k]), "fn": int(m.fn[k])}
+            for t, m in metrics.items()
+        }
+        by_threshold = {key: _iou_or_none(c) for key, c in tally.items()}
+        defined = {
+            t: by_threshold[threshold_key(t)] for t in metrics if by_threshold[threshold_key(t)] is not None
+        }
+        best = max(defined, key=lambda t: (defined[t], -abs(t - 0.5))) if defined else None
+        entry = {
+            "iou@0.5": by_threshold.get(threshold_key(0.5)),
+            "iou@0.4": by_threshold.get(threshold_key(0.4)),
+            "iou_best": None if best is None else defined[best],
+            "best_threshold": best,
+            "by_threshold": by_threshold,
+        }
+        iou[class_task(name)] = {PON_ENTRY: entry}
+        counts[class_task(name)] = {PON_ENTRY: tally}
+    return iou, counts
+
+
+def _iou_or_none(c: dict) -> float | None:
+    union = c["tp"] + c["fp"] + c["fn"]
+    return c["tp"] / union if union > 0 else None
 
 
 def _iou_entries(metrics: dict[int, BEVIoU], tasks) -> tuple[dict, dict]:
@@ -240,7 +300,7 @@ def _iou_entries(metrics: dict[int, BEVIoU], tasks) -> tuple[dict, dict]:
 
 def _measure_cost(run: _Run, sample: dict, warmup: int, runs: int, measure_memory: bool, log) -> dict:
     """Latency, peak memory and parameters of the model on one batch-1 sample."""
-    one = collate_samples([sample]).to(run.device)
+    one = _collate(run.cfg)([sample]).to(run.device)
     latency = measure_latency(run.model, one, warmup=warmup, runs=runs)
     memory = {"peak_memory_mb": None, "error": "not measured (measure_memory=False)"}
     if measure_memory:
@@ -279,15 +339,21 @@ def _budget_record(run: _Run, budget: dict | None) -> dict:
     return {"setting": run.cfg.train.budget, "steps": int(run.ckpt["step"]), **(budget or {})}
 
 
-def _result(run: _Run, metrics: dict[int, BEVIoU], thresholds, cost: dict, dataset: dict) -> dict:
-    """The result dict (schema :data:`~bevkit.eval.results.RESULT_SCHEMA`) up to the run's timing."""
+def _result(run: _Run, metrics: dict, thresholds, cost: dict, dataset: dict) -> dict:
+    """The result dict (schema :data:`~bevkit.eval.results.RESULT_SCHEMA`) up to the run's timing.
+
+    In PON's setting (``setting: "pon"``) the tasks are its 14 classes (``"pon/<class>"``), each
+    with one entry, :data:`~bevkit.eval.results.PON_ENTRY`.
+    """
     cfg = run.cfg
-    iou, counts = _iou_entries(metrics, cfg.tasks)
+    pon = cfg.setting == "pon"
+    iou, counts = _class_entries(metrics) if pon else _iou_entries(metrics, cfg.tasks)
     protocol = cfg.data.protocol
     return {
         "schema": RESULT_SCHEMA,
+        "setting": cfg.setting,
         "transform": cfg.transform_name,
-        "tasks": list(cfg.tasks),
+        "tasks": list(iou) if pon else list(cfg.tasks),
         "iou": iou,
         "counts": counts,
         "thresholds": list(thresholds),
@@ -361,9 +427,14 @@ def evaluate_checkpoint(
         raise EvalError(f"thresholds {tuple(thresholds)} lack {lacking}, which rule {threshold_rule!r} needs")
     run = _load_run(checkpoint, overrides)
     dataset, root = _validation_data(run.cfg, progress)
-    preview = _Preview(list(run.cfg.tasks), preview_samples)
+    pon = run.cfg.setting == "pon"
+    # PON's setting has no preview picture yet (a multi-class map picture is future work).
+    preview = _Preview(list(run.cfg.tasks), 0 if pon else preview_samples)
     t0 = time.perf_counter()
-    metrics = _accumulate(run, dataset, thresholds, preview, progress)
+    if pon:
+        metrics = _accumulate_classes(run, dataset, thresholds, progress)
+    else:
+        metrics = _accumulate(run, dataset, thresholds, preview, progress)
     eval_seconds = time.perf_counter() - t0
     first = dataset[0]
     cost = _measure_cost(run, first, warmup, runs, measure_memory, log)

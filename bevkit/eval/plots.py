@@ -21,7 +21,7 @@ from bevkit.data.visualize import CAMERA_LAYOUT, TASK_COLORS, bev_overlay
 from bevkit.geometry import BEVGrid
 from bevkit.io import atomic_write
 
-from .results import threshold_rule_of, visibility_key
+from .results import entry_key, threshold_rule_of
 
 __all__ = [
     "PREVIEW_FORMAT",
@@ -233,7 +233,7 @@ def plot_predictions(previews: list[tuple[str, dict]], out_path: str | Path, *, 
 # ----------------------------------------------------------------------------- charts
 def _headline_iou(result: dict, task: str) -> float | None:
     """The IoU (%) the result's threshold rule reports (IoU at 0.5 for a result without a rule)."""
-    entry = result["iou"].get(task, {}).get(visibility_key(headline_visibility(task)))
+    entry = result["iou"].get(task, {}).get(entry_key(task, headline_visibility(task)))
     v = None if entry is None else (entry["rule"]["iou"] if "rule" in entry else entry.get("iou@0.5"))
     return None if v is None else 100.0 * v
 
@@ -244,6 +244,8 @@ def _iou_axis_label(rows: list[tuple[str, dict]]) -> str:
 
 
 def _task_label(task: str) -> str:
+    if task.startswith("pon/"):
+        return task[len("pon/") :].replace("_", " ")
     vis = headline_visibility(task)
     return task if task in MAP_TASKS or vis == 1 else f"{task} (vis>={vis})"
 

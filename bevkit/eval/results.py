@@ -60,6 +60,9 @@ __all__ = [
     "result_budget",
     "threshold_rule_of",
     "visibility_key",
+    "PON_ENTRY",
+    "class_task",
+    "entry_key",
     "run_key",
     "checkpoint_tag",
     "result_filename",
@@ -114,6 +117,20 @@ class ResultError(UserInputError):
 def visibility_key(min_visibility: int) -> str:
     """The key of one visibility setting in ``result["iou"][task]``: ``1 -> "min_vis=1"``."""
     return f"min_vis={int(min_visibility)}"
+
+
+#: The one entry key of a class in PON's setting: cells count where the lidar saw them (docs/protocol.md).
+PON_ENTRY = "valid=lidar"
+
+
+def class_task(name: str) -> str:
+    """The ``result["iou"]`` key of one of PON's classes: ``"car" -> "pon/car"`` (never a surround task)."""
+    return f"pon/{name}"
+
+
+def entry_key(task: str, min_visibility: int) -> str:
+    """``result["iou"][task]``'s key: :data:`PON_ENTRY` for a PON class, else :func:`visibility_key`."""
+    return PON_ENTRY if task.startswith("pon/") else visibility_key(min_visibility)
 
 
 def _short_hash(obj) -> str:
@@ -294,8 +311,12 @@ def validate_result(result, source: str | Path = "<dict>") -> dict:
         if not isinstance(by_vis, dict) or not by_vis:
             _fail(source, f"iou[{task!r}] must map 'min_vis=N' to IoU entries")
         for vis, entry in by_vis.items():
-            if not re.fullmatch(r"min_vis=[1-4]", vis):
-                _fail(source, f"iou[{task!r}] has key {vis!r}; keys are 'min_vis=1' .. 'min_vis=4'")
+            if not re.fullmatch(r"min_vis=[1-4]", vis) and vis != PON_ENTRY:
+                _fail(
+                    source,
+                    f"iou[{task!r}] has key {vis!r}; keys are 'min_vis=1' .. 'min_vis=4' "
+                    f"({PON_ENTRY!r} in PON's setting)",
+                )
             lacking = [k for k in IOU_FIELDS if k not in entry]
             if lacking:
                 _fail(source, f"iou[{task!r}][{vis!r}] lacks {lacking}")

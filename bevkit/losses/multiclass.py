@@ -68,8 +68,11 @@ def multiclass_loss(
     valid: torch.Tensor,
     rule: str = "pon_bce",
     class_weights: Sequence[float] | None = None,
+    gamma: float = 2.0,
+    alpha: float = -1.0,
 ) -> torch.Tensor:
-    """The loss under ``rule`` (:data:`MULTICLASS_LOSSES`); ``pon_bce`` takes ``class_weights``."""
+    """The loss under ``rule`` (:data:`MULTICLASS_LOSSES`); ``pon_bce`` takes ``class_weights``,
+    ``focal`` its ``gamma`` and ``alpha``."""
     if rule == "pon_bce":
         if class_weights is None:
             raise ValueError(
@@ -78,5 +81,5 @@ def multiclass_loss(
             )
         return pon_balanced_bce(logits, labels, valid, class_weights)
     if rule == "focal":
-        return multilabel_focal_loss(logits, labels, valid)
+        return multilabel_focal_loss(logits, labels, valid, gamma=gamma, alpha=alpha)
     raise ValueError(f"multiclass_loss: rule must be one of {MULTICLASS_LOSSES}, got {rule!r}")

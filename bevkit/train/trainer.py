@@ -19,6 +19,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from bevkit.config import (
+    PON_TASK,
     ConfigError,
     RunConfig,
     build_dataset,
@@ -30,8 +31,10 @@ from bevkit.config import (
     resolve_init,
 )
 from bevkit.data.batch import Batch, collate_samples
+from bevkit.data.pon import PON_CLASSES, TABLE_CLASSES
+from bevkit.data.pon_dataset import collate_pon
 from bevkit.errors import BevkitError
-from bevkit.eval.metrics import BEVIoU
+from bevkit.eval.metrics import BEVIoU, MultiClassIoU
 from bevkit.io import write_bytes_atomic, write_json_atomic
 from bevkit.losses.bev import BEVLossWeights, bev_loss, masked_targets
 from bevkit.transforms.base import ViewTransform
@@ -85,10 +88,17 @@ def seed_everything(seed: int, deterministic: bool = False) -> None:
 
 
 def compute_loss(model_out, batch: Batch, objective: str, loss_cfg=None) -> tuple[torch.Tensor, dict]:
-    """The stage's objective: ``bev`` (L_BEV, weighted by ``loss_cfg``), ``transform`` (its own) or both."""
+    """The stage's objective: ``bev`` (L_BEV, weighted by ``loss_cfg``), ``transform`` (its own) or both.
+
+    In PON's setting (``batch.classes`` set) the BEV part is the multi-class loss of
+    ``loss_cfg.multiclass`` over the valid cells (and the transform's ``bev_mask``).
+    """
     parts: dict[str, float] = {}
     total = None
-    if objective in ("bev", "bev+transform"):
+    if objective in ("bev", "bev+transform") and batch.classes is not None:
+        total = _multiclass_objective(model_out, batch, loss_cfg)
+        parts["multiclass"] = float(total.detach())
+    elif objective in ("bev", "bev+transform"):
         kwargs = {}
         if loss_cfg is not None:
             kwargs = dict(
@@ -110,6 +120,19 @@ def compute_loss(model_out, batch: Batch, objective: str, loss_cfg=None) -> tupl
         total = t if total is None else total + t
     parts["loss"] = float(total.detach())
     return total, parts
+
+
+def _multiclass_objective(model_out, batch: Batch, loss_cfg) -> torch.Tensor:
+    from bevkit.data.pon import PON_CLASS_WEIGHTS
+    from bevkit.losses import multiclass_loss
+
+    valid = batch.classes.valid
+    if model_out.transform.bev_mask is not None:
+        valid = valid & model_out.transform.bev_mask.bool()
+    rule = "pon_bce" if loss_cfg is None else loss_cfg.multiclass
+    focal = {} if loss_cfg is None else {"gamma": loss_cfg.focal_gamma, "alpha": loss_cfg.focal_alpha}
+    logits = model_out.preds["classes"]["seg"]
+    return multiclass_loss(logits, batch.classes.labels, valid, rule, PON_CLASS_WEIGHTS, **focal)
 
 
 @dataclass
@@ -146,6 +169,7 @@ class Trainer:
         root, version = resolve_data_root(cfg, progress=cfg.train.progress and self.dist.is_main)
         if self.dist.enabled:
             dist.barrier()
+        self.collate = collate_pon if cfg.setting == "pon" else collate_samples
         self.train_set = build_dataset(cfg, cfg.data.train_split, train=True, root=root, version=version)
         self.val_set = build_dataset(cfg, cfg.data.val_split, train=False, root=root, version=version)
         init = resolve_init(cfg, root=root, progress=cfg.train.progress and self.dist.is_main)
@@ -230,7 +254,7 @@ class Trainer:
             batch_size=self.cfg.data.batch_size,
             sampler=sampler,
             num_workers=self.cfg.data.num_workers,
-            collate_fn=collate_samples,
+            collate_fn=self.collate,
             persistent_workers=False,
             pin_memory=self.device.type == "cuda",
             worker_init_fn=_seed_worker,
@@ -456,22 +480,27 @@ class Trainer:
     def validate(self, stage_name: str, epoch: int, step: int) -> dict:
         """IoU over the validation split, summed across ranks."""
         self.model.eval()
-        metric = BEVIoU(self.cfg.tasks).to(self.device)
+        pon = self.cfg.setting == "pon"
+        metric = (MultiClassIoU(PON_CLASSES) if pon else BEVIoU(self.cfg.tasks)).to(self.device)
         loader = self._loader(self.val_set, shuffle=False, epoch=0, start=0)
         seen = set()
         for batch in loader:
             batch = batch.to(self.device)
-            # The sampler pads by wrap-around; count each sample once on this rank.
-            keep = [j for j, tok in enumerate(batch.sample_tokens) if tok not in seen]
-            seen.update(batch.sample_tokens)
+            # The sampler pads by wrap-around; count each item once on this rank.
+            keep = [j for j, key in enumerate(batch.keys) if key not in seen]
+            seen.update(batch.keys)
             if not keep:
                 continue
             with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.use_amp):
                 out = self.model(batch)
+            if pon:
+                classes = batch.classes.index(keep)
+                metric.update(out.preds["classes"]["seg"][keep].float(), classes.labels, classes.valid)
+                continue
             preds = {t: {k: v[keep].float() for k, v in p.items()} for t, p in out.preds.items()}
             targets = {t: _index_targets(tt, keep) for t, tt in batch.targets.items()}
             metric.update(preds, targets)
-        values = metric.compute()
+        values = _multiclass_values(metric) if pon else metric.compute()
         flat = {f"{task}/{k}": float(v) for task, d in values.items() for k, v in d.items()}
         self.metric_logger.log(stage_name, epoch, step, "val", flat)
         if self.dist.is_main:
@@ -516,7 +545,7 @@ class Trainer:
             return []
         # The first validation samples directly: a DataLoader would start its workers for one batch.
         first = range(min(self.cfg.data.batch_size, len(self.val_set)))
-        batch = collate_samples([self.val_set[i] for i in first])
+        batch = self.collate([self.val_set[i] for i in first])
         out_dir = self.run_dir / "pictures" / stage_name / f"step-{step:06d}"
         self.model.eval()
         try:
@@ -565,6 +594,12 @@ class Trainer:
 def _with_buffers(state: dict, buffers: dict | None) -> dict:
     # Non-persistent buffers (normalisation constants) are not part of a state dict.
     return {**state, **{k: v for k, v in (buffers or {}).items() if k in state}}
+
+
+def _multiclass_values(metric: MultiClassIoU) -> dict[str, dict[str, float]]:
+    """``{"pon": {"iou@0.5": mean over the paper's 11 classes, "<class>": IoU, ...}}`` (NaN for undefined)."""
+    ious = metric.compute()
+    return {PON_TASK: {"iou@0.5": metric.mean(TABLE_CLASSES), **ious}}
 
 
 def _index_targets(t, keep):

@@ -45,7 +45,8 @@ def _model(name: str):
     "name", ["lss", "simplebev", "splat2bev", "cvt", "bevformer", "gaussianlss", "pointbev", "ipm"]
 )
 def test_every_builtin_transform_takes_a_monocular_sample_on_pons_grid(pon_pair, name):
-    batch, labels, _ = pon_pair
+    batch = pon_pair
+    labels = batch.classes.labels
     with torch.no_grad():
         seg = _model(name).eval()(batch).preds["classes"]["seg"]
     assert seg.shape == labels.shape == (2, 14, 196, 200) and torch.isfinite(seg).all()
@@ -53,7 +54,8 @@ def test_every_builtin_transform_takes_a_monocular_sample_on_pons_grid(pon_pair,
 
 def test_lss_learns_pons_classes_on_a_sample_pair(pon_pair):
     """20 steps on two camera samples: PON's balanced BCE falls and the map classes are found."""
-    batch, labels, valid = pon_pair
+    batch = pon_pair
+    labels, valid = batch.classes.labels, batch.classes.valid
     model = _model("lss")
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     losses, first = [], None

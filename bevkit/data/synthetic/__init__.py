@@ -6,7 +6,15 @@ like any nuScenes release. ``ensure_default_world()`` makes the demo world on fi
 See ``docs/synthetic-world.md``.
 """
 
-from .cache import DEFAULT_WORLD, default_data_root, ensure_default_world, read_world_marker, world_is_current
+from .cache import (
+    DEFAULT_WORLD,
+    PON_WORLD,
+    default_data_root,
+    ensure_default_world,
+    ensure_pon_world,
+    read_world_marker,
+    world_is_current,
+)
 from .depth import DEPTH_SCALE, exact_depth_path, load_exact_depth
 from .semantics import SEMANTIC_CLASSES, load_semantics, semantics_path
 from .world import (
@@ -23,6 +31,7 @@ from .world import (
 
 __all__ = [
     "DEFAULT_WORLD",
+    "PON_WORLD",
     "DEPTH_SCALE",
     "GENERATOR_VERSION",
     "SEMANTIC_CLASSES",
@@ -33,6 +42,7 @@ __all__ = [
     "build_scene",
     "default_data_root",
     "ensure_default_world",
+    "ensure_pon_world",
     "exact_depth_path",
     "generate_world",
     "load_exact_depth",

@@ -26,7 +26,7 @@ from .objects import (
     make_vehicle,
 )
 
-__all__ = ["MapPolygon", "MapLine", "SceneLayout", "build_layout", "KEYFRAME_INTERVAL_S"]
+__all__ = ["MapPolygon", "MapLine", "SceneLayout", "VEHICLE_MIXES", "build_layout", "KEYFRAME_INTERVAL_S"]
 
 KEYFRAME_INTERVAL_S = 0.5
 # The layout reaches this far around the ego path (metres).
@@ -193,6 +193,48 @@ PARKED_VEHICLES = {
     "vehicle.motorcycle": 0.05,
     "vehicle.bicycle": 0.04,
 }
+
+
+@dataclass(frozen=True)
+class VehicleMix:
+    """Which vehicles a scene's traffic and kerbs draw, and how often a moving truck tows a trailer."""
+
+    moving: dict
+    parked: dict
+    towing: float
+
+
+#: ``WorldConfig.vehicle_mix`` values. ``"nuscenes"`` is the demo world's (cars dominate, as in
+#: nuScenes). ``"pon"`` is for PON's multi-class setting (issue 17): the demo world's mix gave no
+#: trailer at all in its val split, few construction vehicles and a third of nuScenes' truck share
+#: (``benchmarks/pon_class_content.py``), so this mix draws trucks, buses, trailers, construction
+#: vehicles and motorcycles several times as often, and trucks tow twice as often; the share of
+#: each class is measured in docs/synthetic-world.md.
+VEHICLE_MIXES = {
+    "nuscenes": VehicleMix(MOVING_VEHICLES, PARKED_VEHICLES, towing=0.3),
+    "pon": VehicleMix(
+        moving={
+            "vehicle.car": 0.44,
+            "vehicle.truck": 0.18,
+            "vehicle.bus.rigid": 0.10,
+            "vehicle.motorcycle": 0.10,
+            "vehicle.emergency.police": 0.02,
+            "vehicle.construction": 0.08,
+            "vehicle.emergency.ambulance": 0.01,
+            "vehicle.bicycle": 0.03,
+        },
+        parked={
+            "vehicle.car": 0.42,
+            "vehicle.truck": 0.14,
+            "vehicle.construction": 0.12,
+            "vehicle.trailer": 0.14,
+            "vehicle.emergency.police": 0.02,
+            "vehicle.motorcycle": 0.12,
+            "vehicle.bicycle": 0.04,
+        },
+        towing=0.6,
+    ),
+}
 PEDESTRIANS = {
     "human.pedestrian.adult": 0.82,
     "human.pedestrian.child": 0.1,
@@ -204,8 +246,11 @@ PEDESTRIANS = {
 class _Builder:
     """Builds one local layout; a fresh instance per scene."""
 
-    def __init__(self, rng: np.random.Generator, duration_s: float, drive_side: str, location: str):
+    def __init__(
+        self, rng: np.random.Generator, duration_s: float, drive_side: str, location: str, mix: VehicleMix
+    ):
         self.rng = rng
+        self.mix = mix
         self.duration = duration_s
         self.drive_side = drive_side
         self.location = location
@@ -230,17 +275,20 @@ class _Builder:
         self.objects.append(ob)
 
 
-def build_layout(rng: np.random.Generator, num_samples: int, location: str) -> SceneLayout:
+def build_layout(
+    rng: np.random.Generator, num_samples: int, location: str, vehicle_mix: str = "nuscenes"
+) -> SceneLayout:
     """Lay out one scene in its local frame.
 
     Args:
         rng: the scene's random generator (the layout is a pure function of its state).
         num_samples: keyframes of the scene, ``KEYFRAME_INTERVAL_S`` apart.
         location: the official nuScenes map name; Singapore drives on the left.
+        vehicle_mix: a key of :data:`VEHICLE_MIXES`.
     """
     drive_side = "left" if location.startswith("singapore") else "right"
     duration = max(num_samples - 1, 1) * KEYFRAME_INTERVAL_S
-    b = _Builder(rng, duration, drive_side, location)
+    b = _Builder(rng, duration, drive_side, location, VEHICLE_MIXES[vehicle_mix])
 
     # ---------------------------------------------------------------- ego motion
     stationary = rng.random() < 0.08
@@ -558,11 +606,11 @@ def _place_main_traffic(b: _Builder, ego_speed: float, ego_v: float, travel: flo
         density = float(rng.uniform(0.25, 1.0))
         u = -95.0 + float(rng.uniform(0, 15))
         while u < travel + 95.0:
-            cat = _choice(rng, MOVING_VEHICLES)
+            cat = _choice(rng, b.mix.moving)
             if cat == "vehicle.bicycle" and not ln.outermost:
                 cat = "vehicle.car"
             unit = [(cat, *make_vehicle(cat, rng, with_rider=True))]
-            if cat == "vehicle.truck" and rng.random() < 0.3:
+            if cat == "vehicle.truck" and rng.random() < b.mix.towing:
                 unit.append(("vehicle.trailer", *make_vehicle("vehicle.trailer", rng)))
             # Along +u the unit is laid out rear first; a towed trailer is behind its truck.
             order = unit[::-1] if direction > 0 else unit
@@ -607,7 +655,7 @@ def _place_parking_strips(
         for a, c in _subtract_intervals(-95.0, travel + 95.0, cuts):
             u = a + float(rng.uniform(0, 6))
             while True:
-                cat = _choice(rng, PARKED_VEHICLES)
+                cat = _choice(rng, b.mix.parked)
                 size, parts = make_vehicle(cat, rng, with_rider=False)
                 w, l, _ = size
                 if w > width - 0.1:

@@ -56,7 +56,7 @@ def pretraining_world_config(world: WorldConfig, num_scenes: int = PRETRAIN_SCEN
 
 def pretraining_world_root(config: WorldConfig) -> Path:
     """``$BEVKIT_CACHE_DIR/pretrain-world-<key>`` of a pretraining world config."""
-    blob = json.dumps({"generator_version": GENERATOR_VERSION, **asdict(config)}, sort_keys=True)
+    blob = json.dumps({"generator_version": GENERATOR_VERSION, **config.recorded()}, sort_keys=True)
     return cache_base() / f"pretrain-world-{hashlib.sha1(blob.encode()).hexdigest()[:12]}"
 
 

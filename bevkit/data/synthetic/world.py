@@ -39,7 +39,7 @@ from bevkit.io import exclusive_lock, write_json_atomic
 from ..protocol import DataError
 from ..roots import NUSCENES_TABLES
 from .depth import encode_depth_png, exact_depth_path
-from .layout import KEYFRAME_INTERVAL_S, SceneLayout, build_layout
+from .layout import KEYFRAME_INTERVAL_S, VEHICLE_MIXES, SceneLayout, build_layout
 from .map_expansion import LOCATIONS, MapExpansionBuilder, tile_centers
 from .render import Frame, SceneRenderer, encode_jpeg
 from .rig import (
@@ -139,6 +139,18 @@ class WorldConfig:
     val_fraction: float = 0.25
     lidar_beams: int = 32
     sweeps_per_sample: int = 1
+    vehicle_mix: str = "nuscenes"  # a key of layout.VEHICLE_MIXES; "pon" for PON's multi-class setting
+
+    def recorded(self) -> dict:
+        """The fields the marker records and world identities hash.
+
+        A setting added after the demo world existed is left out at its default, so the demo
+        world's marker, identity and every cache keyed by it stay what they were.
+        """
+        d = asdict(self)
+        if d["vehicle_mix"] == "nuscenes":
+            del d["vehicle_mix"]
+        return d
 
     def validate(self) -> None:
         checks = [
@@ -164,6 +176,10 @@ class WorldConfig:
                 "sweeps_per_sample must be an integer >= 0",
             ),
             (isinstance(self.seed, int) and self.seed >= 0, "seed must be a non-negative integer"),
+            (
+                self.vehicle_mix in VEHICLE_MIXES,
+                f"vehicle_mix must be one of {', '.join(VEHICLE_MIXES)}",
+            ),
         ]
         for ok, msg in checks:
             if not ok:
@@ -195,8 +211,8 @@ def read_world_config(root) -> WorldConfig:
         raise FileNotFoundError(f"{path} not found: {root} is not a generated synthetic world")
     with open(path, encoding="utf-8") as f:
         marker = json.load(f)
-    names = WorldConfig.__dataclass_fields__
-    return WorldConfig(**{k: marker[k] for k in names})
+    defaults = asdict(WorldConfig())
+    return WorldConfig(**{k: marker.get(k, defaults[k]) for k in defaults})
 
 
 def scene_name(index: int) -> str:
@@ -288,7 +304,7 @@ def build_scene(config: WorldConfig, index: int) -> SceneSpec:
         raise IndexError(f"scene index {index} is outside the {config.num_scenes} scenes of this world")
     location, center = _scene_slots(config)[index]
     layout_rng = np.random.default_rng([config.seed, index, 0])
-    local = build_layout(layout_rng, config.samples_per_scene, location)
+    local = build_layout(layout_rng, config.samples_per_scene, location, config.vehicle_mix)
     placed = local.to_global(*_placement(config, index, local, center))
     # Instance tokens for every object of an annotated category (only those in range get annotations).
     inst = _Tokens([config.seed, index, 5])
@@ -550,7 +566,8 @@ def _generate_scene(config: WorldConfig, index: int, root: Path, shared: dict, p
 def _map_layout(config: WorldConfig, index: int) -> SceneLayout:
     """Scene ``index``'s map geometry on the global map (its layout without objects, paint or lanes)."""
     location, center = _scene_slots(config)[index]
-    local = build_layout(np.random.default_rng([config.seed, index, 0]), config.samples_per_scene, location)
+    rng = np.random.default_rng([config.seed, index, 0])
+    local = build_layout(rng, config.samples_per_scene, location, config.vehicle_mix)
     placed = local.to_global(*_placement(config, index, local, center))
     return replace(placed, objects=[], paint=[], lanes=[])
 
@@ -564,7 +581,7 @@ def _marker(config: WorldConfig) -> dict:
         "generator": "bevkit.data.synthetic",
         "generator_version": GENERATOR_VERSION,
         "version": SYNTHETIC_VERSION,
-        **asdict(config),
+        **config.recorded(),
     }
 
 
@@ -820,6 +837,7 @@ def generate_world(
     val_fraction: float = 0.25,
     lidar_beams: int = 32,
     sweeps_per_sample: int = 1,
+    vehicle_mix: str = "nuscenes",
     progress: bool = True,
     overwrite: bool = False,
     workers: int | None = None,
@@ -841,6 +859,8 @@ def generate_world(
         val_fraction: share of scenes in bevkit's val split (``bevkit_splits.json``).
         lidar_beams: beams of the LIDAR_TOP sweeps.
         sweeps_per_sample: non-keyframe lidar sweeps between two keyframes.
+        vehicle_mix: the vehicles traffic draws (``layout.VEHICLE_MIXES``): ``"nuscenes"`` or
+            ``"pon"`` (more trucks, buses, trailers, construction vehicles and motorcycles).
         progress: show a tqdm progress bar on stderr (it moves per sample, with a time estimate).
         overwrite: replace an existing non-empty ``out_dir``.
         workers: processes that render scenes in parallel; None picks up to the CPU count
@@ -862,6 +882,7 @@ def generate_world(
         val_fraction,
         lidar_beams,
         sweeps_per_sample,
+        vehicle_mix,
     )
     config.validate()
     workers = _check_workers(workers, config)

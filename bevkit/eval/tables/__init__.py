@@ -9,6 +9,7 @@ that return strings. Nothing here trains, evaluates or prints.
   threshold rule and one budget per table (:class:`MixedSettingsError`) and the best marks
   (:data:`BEST_RULE`, :func:`best_marks`);
 - :mod:`.layouts`: the Splat2BEV paper's layouts, the separate "reported" block and the notes;
+- :mod:`.multiclass`: its second table, per-class IoU and their mean in PON's setting;
 - :mod:`.render`: the renderers, through :class:`pandas.DataFrame` (``to_markdown``, ``to_csv``,
   ``Styler.to_latex``).
 """
@@ -32,6 +33,7 @@ from .model import (
     best_marks,
     size_label,
 )
+from .multiclass import PON_TABLE_NAME, build_pon_table, pon_mean_iou
 from .render import render_all, render_csv, render_latex, render_markdown, render_terminal, table_frame
 
 __all__ = [
@@ -40,6 +42,7 @@ __all__ = [
     "AblationRow",
     "Cell",
     "Column",
+    "PON_TABLE_NAME",
     "MixedSettingsError",
     "ProtocolMismatchError",
     "Row",
@@ -49,6 +52,8 @@ __all__ = [
     "build_paper_tables",
     "best_marks",
     "build_task_table",
+    "build_pon_table",
+    "pon_mean_iou",
     "render_all",
     "render_csv",
     "render_latex",

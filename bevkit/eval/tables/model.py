@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from bevkit.errors import UserInputError
 
-from ..results import THRESHOLD_RULE_TEXT, result_budget, threshold_rule_of, visibility_key
+from ..results import THRESHOLD_RULE_TEXT, entry_key, result_budget, threshold_rule_of
 
 __all__ = [
     "BEST_RULE",
@@ -77,6 +77,7 @@ class Column:
         kind: ``"iou"``, ``"params"``, ``"latency"`` or ``"memory"``.
         task, size, visibility: what an IoU column reads (``visibility`` None for cost columns).
         unit: printed unit (``"%"``, ``"M"``, ``"ms"``, ``"MB"``).
+        members: for a mean IoU column (PON's "mean"), the tasks averaged; empty for one task.
     """
 
     key: str
@@ -88,6 +89,7 @@ class Column:
     visibility: int | None = None
     group: str = ""
     unit: str = "%"
+    members: tuple[str, ...] = ()
 
     @property
     def lower_is_better(self) -> bool:
@@ -294,15 +296,27 @@ def _iou_of(entry: dict):
     return entry["rule"]["iou"] if "rule" in entry else entry.get(HEADLINE)
 
 
+def _task_iou(result: dict, task: str, visibility: int | None) -> tuple[float | None, str | None]:
+    """A task's IoU (%) under the result's threshold rule, or ``(None, why not)``."""
+    entries = result["iou"].get(task)
+    if entries is None:
+        return None, f"not trained or evaluated on {task}"
+    entry = entries.get(entry_key(task, visibility or 1))
+    if entry is None:
+        return None, f"not evaluated with min_visibility={visibility}"
+    v = _iou_of(entry)
+    if v is None:
+        return None, f"{task} has no positive and no predicted cells in the split (IoU undefined)"
+    return 100.0 * v, None
+
+
 def _cell_value(result: dict, col: Column) -> tuple[float | None, str | None]:
+    if col.kind == "iou" and col.members:  # a mean over classes: undefined if any member is
+        values = [_task_iou(result, t, col.visibility) for t in col.members]
+        missing = next((why for v, why in values if v is None), None)
+        return (None, missing) if missing else (statistics.fmean(v for v, _ in values), None)
     if col.kind == "iou":
-        entry = result["iou"][col.task].get(visibility_key(col.visibility))
-        if entry is None:
-            return None, f"not evaluated with min_visibility={col.visibility}"
-        v = _iou_of(entry)
-        if v is None:
-            return None, f"{col.task} has no positive and no predicted cells in the split (IoU undefined)"
-        return 100.0 * v, None
+        return _task_iou(result, col.task, col.visibility)
     if col.kind == "params":
         return result["params"] / 1e6, None
     field_name, what = {"latency": ("latency_ms", "latency"), "memory": ("peak_memory_mb", "peak memory")}[
