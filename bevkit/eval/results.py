@@ -102,7 +102,9 @@ THRESHOLD_RULE_TEXT = {
 
 # Fields added to the config after results existed, with the value every earlier run had: left
 # out of the run key while they hold it (a default-budget run keeps the key it had before).
-_ADDED_FIELDS = {("train", "budget"): "steps"}
+_ADDED_FIELDS = {("train", "budget"): "steps", ("loss", "multiclass"): "pon_bce"}
+# Top-level fields added likewise (``setting``: every earlier run was a surround one).
+_ADDED_TOP = {"setting": "surround"}
 # Sections added to the config after results existed: left out of the run key while they hold the
 # values every earlier run used, so adding a setting does not orphan the results measured before it.
 _ADDED_SECTIONS = {
@@ -156,6 +158,9 @@ def run_key(config: dict, tag: str = "final") -> str:
     for (section, name), default in _ADDED_FIELDS.items():
         if d.get(section, {}).get(name, default) == default:
             d.get(section, {}).pop(name, None)
+    for name, default in _ADDED_TOP.items():
+        if d.get(name, default) == default:
+            d.pop(name, None)
     # The model section in the flat form every earlier result used (bevkit.config.flat_model_section).
     d["model"] = flat_model_section(d.get("model") or {})
     for section, defaults in _ADDED_SECTIONS.items():

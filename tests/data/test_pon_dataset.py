@@ -50,3 +50,36 @@ def test_each_camera_of_each_keyframe_is_a_sample_on_pons_grid(world, nusc):
 def test_a_pon_split_on_a_root_without_its_scenes_is_one_line(world):
     with pytest.raises(DataError, match=r"split 'pon_val' .* 148 .* missing"):
         PONDataset(world.root, world.version, "pon_val")
+
+
+def test_targets_are_cached_under_the_datas_identity_and_read_back_equal(world, tmp_path, monkeypatch):
+    import bevkit.data.pon_dataset as pon_dataset
+    from bevkit.data.roots import data_root_identity
+
+    args = (world.root, world.version, world.val_split)
+    fresh = PONDataset(*args)[0]
+    cached = PONDataset(*args, cache_targets=True, cache_dir=tmp_path)
+    first = cached[0]
+    (path,) = tmp_path.rglob("*.npz")
+    assert data_root_identity(world.root, world.version) in path.parts
+    assert torch.equal(first["labels"], fresh["labels"]) and torch.equal(first["valid"], fresh["valid"])
+
+    def no_ray_cast(*a, **k):
+        raise AssertionError("targets were recomputed instead of read from the cache")
+
+    monkeypatch.setattr(pon_dataset, "pon_targets", no_ray_cast)
+    again = PONDataset(*args, cache_targets=True, cache_dir=tmp_path)[0]
+    assert torch.equal(again["labels"], fresh["labels"]) and torch.equal(again["valid"], fresh["valid"])
+    # A damaged file is recomputed (here: the ray cast is called) and replaced.
+    path.write_bytes(b"not an npz")
+    with pytest.raises(AssertionError, match="recomputed"):
+        PONDataset(*args, cache_targets=True, cache_dir=tmp_path)[0]
+
+
+def test_max_samples_spreads_over_the_split_and_exact_depth_is_resized_like_the_image(world):
+    full = PONDataset(world.root, world.version, world.val_split)
+    few = PONDataset(world.root, world.version, world.val_split, max_samples=4, depth_source="exact")
+    assert len(few) == 4 and few.items[0] == full.items[0] and few.items[-1] == full.items[-1]
+    item = few[0]
+    assert item["depth"].shape == (1, 1, 608, 800) and item["depth_valid"].shape == item["depth"].shape
+    assert item["depth"][..., 600:, :].abs().max() == 0 and item["depth_valid"][..., :600, :].any()
