@@ -164,7 +164,12 @@ def _cmd_data_show(args) -> int:
             f"--index {args.index} is outside the {len(dataset)} samples of split {split!r}; "
             f"give --index 0..{len(dataset) - 1}"
         )
-    out = draw_sample(dataset[args.index], dataset.protocol, args.out, grid=dataset.grid)
+    if cfg.setting == "pon":
+        from bevkit.data.pon_visualize import draw_pon_sample
+
+        out = draw_pon_sample(dataset[args.index], args.out, cfg.data.grid)
+    else:
+        out = draw_sample(dataset[args.index], dataset.protocol, args.out, grid=dataset.grid)
     print(f"bevkit data show: wrote {out}")
     return 0
 

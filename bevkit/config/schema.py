@@ -351,7 +351,8 @@ def build_config(overrides: list[str] | None = None, transform_config_cls: type 
     OmegaConf.set_struct(base, True)
     preset_items += _transform_preset_items(transform, preset, transform_config_cls)
     merged = base
-    sources = (("preset " + preset, preset_items), ("setting " + setting, setting_items(setting, preset)))
+    setting_list = setting_items(setting, preset) + _transform_setting_items(setting, transform_config_cls)
+    sources = (("preset " + preset, preset_items), ("setting " + setting, setting_list))
     for source, items in (*sources, ("override", rest)):
         for item in items:
             merged = _merge_one(merged, item, source)
@@ -432,6 +433,13 @@ def _transform_preset_items(transform: str, preset: str, config_cls: type) -> li
     # A transform may ship per-preset defaults as a ClassVar ``PRESETS = {"cpu": [...], ...}`` on its Config.
     table = getattr(config_cls, "PRESETS", None) or {}
     return [f"transform.{item}" for item in table.get(preset, [])]
+
+
+def _transform_setting_items(setting: str, config_cls: type) -> list[str]:
+    # A transform may need other defaults in a setting: ClassVar ``SETTINGS = {"pon": [...]}`` on its
+    # Config (BEVFormer: one camera embedding, as PON's samples have one camera).
+    table = getattr(config_cls, "SETTINGS", None) or {}
+    return [f"transform.{item}" for item in table.get(setting, [])]
 
 
 def _merge_one(cfg, item: str, source: str):

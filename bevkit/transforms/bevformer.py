@@ -111,6 +111,8 @@ class BEVFormerSCAConfig:
         "cpu": ["embed_dims=64", "feedforward_channels=128", "num_layers=1", "query_stride=4"],
         "paper": [],
     }
+    # PON's samples are one-camera rigs (bevkit.config.setting_items): one camera embedding.
+    SETTINGS: ClassVar[dict[str, list[str]]] = {"pon": ["num_cams=1"]}
 
     def __post_init__(self) -> None:
         def need(ok: bool, msg: str) -> None:
