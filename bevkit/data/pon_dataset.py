@@ -13,6 +13,8 @@ change): a departure from PON, whose FPN takes any size.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import zipfile
 from pathlib import Path
 
@@ -23,6 +25,7 @@ from PIL import Image
 from bevkit.geometry import resize_affine
 from bevkit.io import atomic_write
 
+from .cache import default_cache_dir
 from .depth import ReferenceDepth
 from .nuscenes_dataset import _check_root_and_version, resolve_split
 from .pon import (
@@ -34,6 +37,7 @@ from .pon import (
     to_bev_raster,
 )
 from .protocol import CAMERAS, DataError
+from .roots import data_root_identity
 
 __all__ = ["PONDataset", "PON_INPUT_SIZE", "PON_TARGETS_VERSION", "collate_pon"]
 
@@ -62,7 +66,7 @@ class PONDataset(torch.utils.data.Dataset):
         depth_source: None, or a file-based reference depth (``"exact"``, ``"dir:<path>"``; see
             :class:`~bevkit.data.depth.ReferenceDepth`), resized like the image: ``depth [1, 1, H, W]``
             and ``depth_valid`` are added to each item.
-        max_samples: keep the first N items (evenly spaced over the split, so every scene counts).
+        max_samples: keep N items, evenly spaced over the split (so every scene counts).
         cache_targets: keep each item's targets in a cache file (they cost a lidar ray cast):
             ``<cache_dir>/<version>/<root identity>/pon-<grid>-v<PON_TARGETS_VERSION>/<token>.npz``.
         cache_dir: the cache root; None for :func:`~bevkit.data.cache.default_cache_dir`.
@@ -92,7 +96,7 @@ class PONDataset(torch.utils.data.Dataset):
         scenes = set(resolve_split(self.root, self.version, self.split, [s["name"] for s in self.nusc.scene]))
         self.items: list[tuple[str, str]] = []
         self._location: dict[str, str] = {}
-        self._location_scene: dict[str, str] = {}  # sample token -> scene name
+        self._scene_of: dict[str, str] = {}  # sample token -> scene name
         for scene in self.nusc.scene:
             if scene["name"] not in scenes:
                 continue
@@ -104,7 +108,7 @@ class PONDataset(torch.utils.data.Dataset):
                     raise DataError(f"sample {token} has no {', '.join(missing)}; pass cameras= the rig has")
                 self.items += [(token, channel) for channel in self.cameras]
                 self._location[token] = self.nusc.get("log", scene["log_token"])["location"]
-                self._location_scene[token] = scene["name"]
+                self._scene_of[token] = scene["name"]
                 token = sample["next"]
         if max_samples is not None and 0 < max_samples < len(self.items):
             picks = np.linspace(0, len(self.items) - 1, max_samples).round().astype(int)
@@ -113,18 +117,13 @@ class PONDataset(torch.utils.data.Dataset):
         self.depth = ReferenceDepth(depth_source, self.root) if depth_source else None
         if self.depth is not None and self.depth.kind == "lidar":
             raise DataError(
-                "PONDataset reads file-based depth only (exact, dir:<path>); give depth_source=None for lidar"
+                "PONDataset reads depth maps from files (exact, dir:<path>); lidar depth is not built for "
+                "PON's samples: give depth_source=None"
             )
         self.target_dir = self._target_dir(cache_dir) if cache_targets else None
 
     def _target_dir(self, cache_dir) -> Path:
         """The folder of this data's and grid's cached targets (see the class docstring)."""
-        import hashlib
-        import json
-
-        from .cache import default_cache_dir
-        from .roots import data_root_identity
-
         blob = json.dumps(self.grid.as_dict(), sort_keys=True, default=str).encode()
         key = f"pon-{hashlib.sha1(blob).hexdigest()[:8]}-v{PON_TARGETS_VERSION}"
         base = default_cache_dir(self.root) if cache_dir is None else Path(cache_dir).expanduser()
@@ -150,14 +149,12 @@ class PONDataset(torch.utils.data.Dataset):
 
     def identity(self) -> dict:
         """What this dataset is, for results: version, split, size, a hash of the items, grid, cameras."""
-        import hashlib
-
         digest = hashlib.sha1("\n".join(f"{t}/{c}" for t, c in self.items).encode()).hexdigest()[:12]
         return {
             "version": self.version,
             "split": self.split,
             "num_samples": len(self),
-            "num_scenes": len({self._location_scene.get(t) for t, _ in self.items}),
+            "num_scenes": len({self._scene_of.get(t) for t, _ in self.items}),
             "samples_hash": digest,
             "setting": "pon",
             "cameras": list(self.cameras),
@@ -228,14 +225,19 @@ class PONDataset(torch.utils.data.Dataset):
             "camera": channel,
         }
         if self.depth is not None:
-            depth = np.zeros(padded.shape[:2], np.float32)
-            source_hw = (int(sd["height"]), int(sd["width"]))
-            A = resize_affine(width / sd["width"], height / sd["height"])
-            path = self.depth.depth_file(channel, sd["filename"])
-            depth[:height] = self.depth.from_file(path, source_hw, A, (height, width), sample_token)
-            item["depth"] = torch.from_numpy(depth)[None, None]
+            item["depth"] = torch.from_numpy(self._depth(sd, padded.shape[0]))[None, None]
             item["depth_valid"] = item["depth"] > 0
         return item
+
+    def _depth(self, sd: dict, padded_height: int) -> np.ndarray:
+        """``[H_padded, W]`` reference depth of a camera image, resized like it, zero in the padding."""
+        height, width = self.input_size
+        depth = np.zeros((padded_height, width), np.float32)
+        A = resize_affine(width / sd["width"], height / sd["height"])
+        path = self.depth.depth_file(sd["channel"], sd["filename"])
+        source_hw = (int(sd["height"]), int(sd["width"]))
+        depth[:height] = self.depth.from_file(path, source_hw, A, (height, width), sd["sample_token"])
+        return depth
 
 
 def collate_pon(items: list[dict]):
