@@ -124,7 +124,6 @@ def pon_split_name(split: str, version: str) -> str:
 
 def _pon_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version: str):
     from bevkit.data.pon_dataset import PONDataset
-    from bevkit.data.synthetic import SYNTHETIC_VERSION
 
     depth = resolve_depth_source(cfg, version)
     if depth == "lidar":
@@ -140,8 +139,7 @@ def _pon_dataset(cfg: RunConfig, split: str, *, train: bool, root: str, version:
         depth_source=depth,
         cache_dir=cfg.data.cache_dir,
         max_samples=cfg.data.max_train_samples if train else cfg.data.max_val_samples,
-        # Targets are a pure function of the data: cached on disk where the data is bevkit's own.
-        cache_targets=version == SYNTHETIC_VERSION or cfg.data.cache_dir is not None,
+        cache_targets=True,  # as the surround setting's targets: a pure function of the data and grid
     )
 
 

@@ -198,10 +198,18 @@ class PONDataset(torch.utils.data.Dataset):
         t = pon_targets(self.nusc, nusc_map, sd["token"], self.grid, polygons)
         labels, valid = to_bev_raster(t.masks), to_bev_raster(t.valid)
         if path is not None:
-            stacked = np.concatenate([labels, valid[None]])
+            self._cache(path, np.concatenate([labels, valid[None]]))
+        return labels, valid
+
+    def _cache(self, path: Path, stacked: np.ndarray) -> None:
+        try:
             with atomic_write(path, "wb") as fh:
                 np.savez_compressed(fh, bits=np.packbits(stacked), shape=np.asarray(stacked.shape))
-        return labels, valid
+        except PermissionError:
+            raise DataError(
+                f"cannot write the target cache under {self.target_dir.parent.parent}; give data.cache_dir= "
+                "(or BEVKIT_CACHE_DIR) a writable folder"
+            ) from None
 
     def __getitem__(self, index: int) -> dict:
         sample_token, channel = self.items[index]
