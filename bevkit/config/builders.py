@@ -198,9 +198,9 @@ class _RunWorld:
     @property
     def is_demo(self) -> bool:
         """Whether the run reads its setting's default world (no ``data.root``, and that world is there)."""
-        from bevkit.data.synthetic import DEFAULT_WORLD, PON_WORLD, world_is_current
+        from bevkit.data.synthetic import PON_WORLD, world_is_current
 
-        world = PON_WORLD if self.setting == "pon" else DEFAULT_WORLD
+        world = PON_WORLD if self.setting == "pon" else None  # None: the demo world's config
         return self.data_root is None and world_is_current(self.root, world)
 
 
