@@ -52,8 +52,15 @@ def test_two_cpu_ranks_match_one_process_with_accumulation(tiny_world, tmp_path)
     a = _params(ddp_dir / "checkpoints" / "last.pt")
     b = _params(tmp_path / "single" / "checkpoints" / "last.pt")
     assert a.keys() == b.keys()
+    # float32 sums in another order (an all-reduce against accumulation) differ by up to 3.2e-6 on
+    # some of these machines (2026-12-21); the tolerance is 1e-5, and a run that steps on every
+    # micro-batch instead (the mistake this catches) must land well outside it.
     for k in a:
         torch.testing.assert_close(
-            a[k], b[k], rtol=1e-4, atol=1e-6, msg=lambda m, k=k: f"rank-averaged weights differ at {k}: {m}"
+            a[k], b[k], rtol=1e-4, atol=1e-5, msg=lambda m, k=k: f"rank-averaged weights differ at {k}: {m}"
         )
+    unaccumulated = make_cfg(tiny_world, tmp_path / "unacc", "train.epochs=2", "train.optimizer=sgd")
+    Trainer(unaccumulated, log=lambda m: None).fit()
+    c = _params(tmp_path / "unacc" / "checkpoints" / "last.pt")
+    assert max(float((a[k] - c[k]).abs().max()) for k in a) > 10 * 1e-5
     assert torch.load(ddp_dir / "checkpoints" / "last.pt", weights_only=True)["step"] == 2
