@@ -206,3 +206,61 @@ def test_pon_targets_of_a_camera(world, nusc):
     assert targets.of("drivable_area")[targets.valid].any()
     with pytest.raises(ValueError, match="'tram' is not one of PON's 14 classes: drivable_area"):
         targets.of("tram")
+
+
+def _lidar_in_camera_by_the_devkit(nusc, cam: dict) -> np.ndarray:
+    """The keyframe's LIDAR_TOP points in the camera frame, moved the devkit's own way
+    (``map_pointcloud_to_image``: lidar -> ego -> global -> ego at the camera's time -> camera)."""
+    from nuscenes.utils.data_classes import LidarPointCloud
+    from pyquaternion import Quaternion
+
+    lidar = nusc.get("sample_data", nusc.get("sample", cam["sample_token"])["data"]["LIDAR_TOP"])
+    pc = LidarPointCloud.from_file(nusc.get_sample_data_path(lidar["token"]))
+    for record in (
+        nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"]),
+        nusc.get("ego_pose", lidar["ego_pose_token"]),
+    ):
+        pc.rotate(Quaternion(record["rotation"]).rotation_matrix)
+        pc.translate(np.array(record["translation"]))
+    for record in (
+        nusc.get("ego_pose", cam["ego_pose_token"]),
+        nusc.get("calibrated_sensor", cam["calibrated_sensor_token"]),
+    ):
+        pc.translate(-np.array(record["translation"]))
+        pc.rotate(Quaternion(record["rotation"]).rotation_matrix.T)
+    return pc.points[:3].T
+
+
+def test_occlusion_equals_a_brute_force_ray_cast_of_the_worlds_lidar(world, nusc):
+    """Each cell's ray (PON's ``x / z`` bin), then every lidar point on it: the cell is seen when a
+    point of its ray lies at or beyond it. Points and cells are walked one by one in Python, from
+    points the devkit moved; the targets' valid cells (bevkit's own move of the points) agree."""
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    token = _camera_tokens(nusc)[0]
+    cam = nusc.get("sample_data", token)
+    points = _lidar_in_camera_by_the_devkit(nusc, cam)
+    width = GRID.resolution / GRID.z_max
+    offset, rays = GRID.x_min / width, int((GRID.x_max - GRID.x_min) / width)
+    deepest: dict[int, float] = {}
+    for px, _, pz in points:
+        if pz <= 0:
+            continue
+        ray = round(px / pz / width - offset)
+        if 0 < ray < rays:
+            deepest[ray] = max(deepest.get(ray, 0.0), pz)
+    x, z = GRID.centres()
+    seen = np.zeros(GRID.shape, bool)
+    for i in range(len(z)):
+        for j in range(len(x)):
+            seen[i, j] = deepest.get(round(x[j] / z[i] / width - offset), 0.0) >= z[i]
+    assert 0.05 < seen.mean() < 0.95
+    np.testing.assert_array_equal(occlusion_mask(GRID, points), ~seen)
+    scene = nusc.get("scene", nusc.get("sample", cam["sample_token"])["scene_token"])
+    nusc_map = NuScenesMap(dataroot=str(world.root), map_name=nusc.get("log", scene["log_token"])["location"])
+    valid = pon_targets(nusc, nusc_map, token).valid
+    K = np.asarray(nusc.get("calibrated_sensor", cam["calibrated_sensor_token"])["camera_intrinsic"])
+    in_view = fov_mask(GRID, K, cam["width"])
+    assert not (valid & ~seen).any()  # a valid cell is always one the lidar saw
+    # ... and a seen cell in view is valid unless a box of a class PON does not map covers it.
+    assert (in_view & seen & ~valid).mean() < 0.01
