@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pytest
-
 from bevkit.compare import runner
 from bevkit.compare.grid import RunSpec
 from bevkit.eval.results import load_result
@@ -51,7 +49,6 @@ def _grid_runs(manifest: dict) -> list:
     return out
 
 
-@pytest.mark.skipif(not (FOLDER / "compare.json").is_file(), reason="no committed PON-setting table")
 def test_the_committed_pon_table_re_renders_byte_identically(tmp_path, monkeypatch):
     manifest = json.loads((FOLDER / "compare.json").read_text())
     grid_runs = _grid_runs(manifest)
