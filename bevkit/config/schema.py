@@ -383,9 +383,8 @@ def _validate(cfg: RunConfig) -> None:
             raise ConfigError(f"train.{key}={getattr(cfg.train, key)} must be at least 1")
     if cfg.train.pictures_every < 0:
         raise ConfigError(f"train.pictures_every={cfg.train.pictures_every}: give a step count, or 0 for off")
-    for key, choices in (("multiclass", ("pon_bce", "focal")),):
-        if getattr(cfg.loss, key) not in choices:
-            raise ConfigError(f"loss.{key}={getattr(cfg.loss, key)!r}; choose one of {', '.join(choices)}")
+    if cfg.loss.multiclass not in ("pon_bce", "focal"):
+        raise ConfigError(f"loss.multiclass={cfg.loss.multiclass!r}; choose one of pon_bce, focal")
     for key, choices in (
         ("optimizer", ("adamw", "sgd")),
         ("schedule", ("onecycle", "cosine", "constant")),
