@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from .cameras import OrthoCamera, PinholeCamera
-from .numba_backend import numba_blend, numba_usable, require_numba
+from .numba_backend import numba_blend, numba_project, numba_usable, require_numba
 from .projection import EPS2D, project_gaussians, quat_scale_to_covariance
 from .rasterize_torch import DEFAULT_PAIR_BUDGET, rasterize_sorted
 
@@ -146,16 +146,29 @@ def _check_inputs(
         raise ValueError(f"width and height must be positive, got {width} x {height}")
 
 
-def _render_one(
-    means, opacities, features, camera, width, height, covariances, background, near, far, eps2d, blend
-) -> RenderOutput:
-    C = features.shape[-1]
+def _project_torch(means, opacities, camera, width, height, *, covariances, quats, scales, eps2d, near, far):
+    """What the renderer reads of :func:`project_gaussians`: means2d, conics, depths, visible, sigma_max."""
+    if covariances is None:
+        covariances = quat_scale_to_covariance(quats, scales)
     proj = project_gaussians(
         means, covariances, camera, width, height, opacities=opacities, eps2d=eps2d, near=near, far=far
     )
     with torch.no_grad():
         sigma_max = torch.amax(proj.cov2d.diagonal(dim1=-2, dim2=-1), dim=-1).clamp_min(0).sqrt()
-        absurd = int((proj.visible & (sigma_max > _ABSURD_FOOTPRINT * max(width, height))).sum())
+    return proj.means2d, proj.conics, proj.depths, proj.visible, sigma_max
+
+
+def _render_one(
+    means, opacities, features, camera, width, height, shape, background, project, blend
+) -> RenderOutput:
+    """One view: ``project`` (torch, or numba's fused kernel), the depth sort, then ``blend``.
+
+    ``shape`` holds ``covariances`` or ``quats`` and ``scales``; ``project`` is called with it and
+    the projection settings already bound.
+    """
+    C = features.shape[-1]
+    means2d, conics, depths, visible, sigma_max = project(means, opacities, camera, width, height, **shape)
+    absurd = int((visible & (sigma_max > _ABSURD_FOOTPRINT * max(width, height))).sum())
     if absurd:
         warnings.warn(
             f"{absurd} Gaussians have a 2D standard deviation over {_ABSURD_FOOTPRINT:g}x the "
@@ -163,17 +176,17 @@ def _render_one(
             stacklevel=4,  # the caller of rasterize_gaussians_batched (via _render_views_cpu)
         )
     # Visible Gaussians front to back; index_select is the fast gather on CPU.
-    visible = torch.nonzero(proj.visible).squeeze(1)
-    depth_all = proj.depths.detach()
+    visible = torch.nonzero(visible).squeeze(1)
+    depth_all = depths.detach()
     idx = torch.index_select(
         visible, 0, torch.sort(torch.index_select(depth_all, 0, visible), stable=True)[1]
     )
     # Depth and alpha are two more channels (camera z, and ones); the blend reads row idx[k] of
     # them for the k-th Gaussian front to back.
-    stacked = torch.cat([features, proj.depths[:, None], torch.ones_like(proj.depths)[:, None]], dim=1)
+    stacked = torch.cat([features, depths[:, None], torch.ones_like(depths)[:, None]], dim=1)
     feats, depth_img, alpha_img = blend(
-        torch.index_select(proj.means2d, 0, idx),
-        torch.index_select(proj.conics, 0, idx),
+        torch.index_select(means2d, 0, idx),
+        torch.index_select(conics, 0, idx),
         torch.index_select(opacities, 0, idx),
         stacked,
         height,
@@ -297,7 +310,10 @@ def rasterize_gaussians_batched(
             means, opacities, features, cameras, width, height, background=background, **shape, **projection
         )
         return RenderOutput(features=feats, depth=depth, alpha=alpha)
-    blend = numba_blend if chosen == "numba" else functools.partial(_torch_blend, pair_budget=pair_budget)
+    if chosen == "numba":
+        project, blend = numba_project, numba_blend
+    else:
+        project, blend = _project_torch, functools.partial(_torch_blend, pair_budget=pair_budget)
     return _render_views_cpu(
         means,
         opacities,
@@ -307,6 +323,7 @@ def rasterize_gaussians_batched(
         height,
         per_view=per_view,
         background=background,
+        project=project,
         blend=blend,
         **shape,
         **projection,
@@ -348,17 +365,21 @@ def _render_views_cpu(
     near: float,
     far: float,
     eps2d: float,
+    project,
     blend,
 ) -> RenderOutput:
-    """Each view projected in torch and blended by ``blend`` (torch or numba), stacked to ``[V, H, W, ...]``.
+    """Each view projected by ``project`` and blended by ``blend`` (torch's, or numba's compiled
+    kernels, which project from quaternions directly), stacked to ``[V, H, W, ...]``.
 
     The inputs are checked and, when ``per_view``, all carry the view dim ``[V, N, ...]``.
     """
-    if covariances is None:
-        covariances = quat_scale_to_covariance(quats, scales)
+    if covariances is None and project is _project_torch:  # one covariance for every view
+        covariances, quats, scales = quat_scale_to_covariance(quats, scales), None, None
+    project = functools.partial(project, eps2d=eps2d, near=near, far=far)
     renders = []
     for v, cam in enumerate(cameras):
-        pick = (lambda t, v=v: t[v]) if per_view else (lambda t: t)
+        pick = (lambda t, v=v: t if t is None else t[v]) if per_view else (lambda t: t)
+        shape = {"covariances": pick(covariances), "quats": pick(quats), "scales": pick(scales)}
         renders.append(
             _render_one(
                 pick(means),
@@ -367,11 +388,9 @@ def _render_views_cpu(
                 cam.to(device=means.device, dtype=means.dtype),
                 width,
                 height,
-                pick(covariances),
+                shape,
                 None if background is None else background[v],
-                near,
-                far,
-                eps2d,
+                project,
                 blend,
             )
         )

@@ -1,10 +1,10 @@
 """Choosing the compiled CPU backend (numba): is it installed, does it work here, and the fallback.
 
 numba is imported only when a render first considers it (``import numba`` costs about half a
-second). "auto" runs a one-pixel render, forward and backward, once per dtype; any failure
-(a broken numba or LLVM) or a missing install is one warning line, and the process renders
-with torch from then on. Asking for ``backend="numba"`` where it cannot run is a one-line
-``ValueError``.
+second). "auto" runs a one-pixel render and the fused projection of one Gaussian, forward and
+backward, once per dtype; any failure (a broken numba or LLVM) or a missing install is one
+warning line, and the process renders with torch from then on. Asking for ``backend="numba"``
+where it cannot run is a one-line ``ValueError``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import warnings
 
 import torch
 
-__all__ = ["numba_available", "numba_blend", "numba_usable", "require_numba"]
+__all__ = ["numba_available", "numba_blend", "numba_project", "numba_usable", "require_numba"]
 
 
 def numba_available() -> bool:
@@ -46,6 +46,9 @@ def _numba_ready(dtype: torch.dtype) -> bool:
             conics = torch.tensor([[1.0, 0.0, 1.0]], dtype=dtype)
             opac = torch.full((1,), 0.5, dtype=dtype)
             numba_blend(means2d, conics, opac, torch.ones(1, 1, dtype=dtype), 1, 1).sum().backward()
+            means = torch.zeros(1, 3, dtype=dtype, requires_grad=True)
+            quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=dtype)
+            _warm_up_projection(means, quats, torch.ones(1, 3, dtype=dtype)).backward()
     except Exception as exc:  # noqa: BLE001 - any failure of the optional backend means "use torch"
         _NUMBA_BROKEN = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
         warnings.warn(
@@ -55,6 +58,19 @@ def _numba_ready(dtype: torch.dtype) -> bool:
         return False
     _NUMBA_READY.add(dtype)
     return True
+
+
+def _warm_up_projection(means, quats, scales) -> torch.Tensor:
+    """The summed outputs of the fused projection of one Gaussian 2 m in front of a pinhole camera."""
+    from .cameras import PinholeCamera
+    from .project_numba import numba_project
+
+    cam = PinholeCamera(torch.eye(3, dtype=means.dtype), torch.eye(4, dtype=means.dtype))
+    means2d, conics, depths, _, _ = numba_project(
+        means + torch.tensor([0.0, 0.0, 2.0], dtype=means.dtype), torch.ones(1, dtype=means.dtype), cam, 1, 1,
+        quats=quats, scales=scales, eps2d=0.3, near=0.01, far=1e10,
+    )  # fmt: skip
+    return means2d.sum() + conics.sum() + depths.sum()
 
 
 def numba_usable(dtype: torch.dtype) -> bool:
@@ -88,3 +104,10 @@ def numba_blend(*args, **kwargs):
     from .rasterize_numba import numba_blend as blend
 
     return blend(*args, **kwargs)
+
+
+def numba_project(*args, **kwargs):
+    """:func:`bevkit.render.project_numba.numba_project`, imported on first use."""
+    from .project_numba import numba_project as project
+
+    return project(*args, **kwargs)

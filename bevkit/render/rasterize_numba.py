@@ -11,19 +11,19 @@ CUDA kernels rather than like the torch backend's sparse products:
    tiles; a count, a prefix sum and a fill list every tile's Gaussians. The input is already
    front to back, and the fill keeps that order, so no per-tile sort is needed (gsplat sorts
    by ``(tile, depth)`` keys because its input is not sorted).
-2. **Chunks and candidates.** A tile reads its list in chunks (gsplat's shared-memory batch;
-   the forward's first is ``FIRST_CHUNK`` long, doubling up to ``CHUNK``). Each entry of a
-   chunk is cut into one exact column span per tile row, which lists it for the pixels it can
-   reach: a pixel never evaluates a Gaussian that cannot reach it.
-3. **Forward**, parallel over tiles: each pixel walks its candidates front to back with a
-   float64 transmittance and stops early; the tile stops reading once every pixel stopped.
-   A pixel keeps its final ``T`` and how far along the tile's list it walked.
-4. **Backward**, parallel over tiles: each pixel walks back to front from where it stopped,
-   recovering ``T`` by division from the stored final value, as gsplat does, with a running
-   sum of what lies behind. No per-pair tensor is ever built. A chunk accumulates its
-   Gaussians' gradients in a contiguous block and adds the touched ones once to its worker's
-   buffers (tiles are dealt round-robin to ``workers`` workers, so the sum is deterministic),
-   which are summed in place at the end.
+2. **Forward**, parallel over tiles: a tile takes its Gaussians front to back, and cuts each
+   one's padded ellipse into one exact column span per tile row; the pixels of the spans that
+   have not stopped blend it (float64 transmittance, early stop). So a pixel evaluates only the
+   Gaussians that can reach it (in BEV scenes about 56 of a tile's ~870), in the order gsplat's
+   per-pixel loop does, while the Gaussian's parameters and feature row stay in registers and
+   L1 over its pixels. Rows whose pixels all stopped are skipped; the tile ends when every pixel
+   stopped. A pixel keeps its final ``T`` and how far along the tile's list it blended.
+3. **Backward**, parallel over tiles: the same spans, the tile's Gaussians back to front from
+   the furthest stop; each pixel recovers ``T`` in front of a Gaussian by dividing its stored
+   final value by ``1 - alpha``, as gsplat does, and keeps one running sum of what lies behind.
+   No per-pair tensor is ever built. A Gaussian's gradients over the tile gather in scalars and
+   one channel row and go once to its worker's buffers (tiles are dealt round-robin to
+   ``workers`` workers, so the sum is deterministic), which are summed in place at the end.
 
 The hot loops index 2D arrays (``feats[g, ch]``) rather than taking row views, whose
 reference counting is an atomic shared by the threads, and every large buffer is filled
@@ -54,12 +54,6 @@ except ImportError:  # pragma: no cover - exercised through bevkit.render.api's 
 __all__ = ["TILE", "numba_blend", "NumbaBlend"]
 
 TILE = 8
-# Entries of a tile's list handled at a time (gsplat's shared-memory batch): a tile stops
-# reading its list once every pixel stopped, and the per-pixel candidate lists stay small.
-CHUNK = 256
-# The forward's first chunk, doubling up to CHUNK: in opaque views most pixels stop within a
-# few Gaussians, and a full first chunk would cut spans no pixel reaches.
-FIRST_CHUNK = 32
 _ALPHA_MIN = 1.0 / 255.0
 _ALPHA_MAX = 0.999
 _T_MIN = 1e-4
@@ -152,72 +146,39 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         return offsets, ids
 
     @njit(cache=True)
-    def chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, row_limit, geo, cand, n_cand):
-        """Copy entries ``k0:k1`` of a tile's list into ``geo [7, CHUNK]``; list per pixel those it may blend.
-
-        ``cand[pix, :n_cand[pix]]`` are the chunk-local entries whose padded ellipse holds the
-        pixel centre, front to back; the row of pixel ``(y0 + r, x0 + jj)`` is ``pix = r * TILE
-        + jj``. Each entry's ellipse is cut into one exact column span per tile row, so a pixel
-        never looks at a Gaussian that cannot reach it (most of a tile's list, in BEV scenes).
-        Row ``r`` lists only entries ``n < row_limit[r]``: rows whose pixels all stopped list none.
-        """
-        n_cand[:] = 0
-        for n in range(k1 - k0):
-            g = ids[k0 + n]
-            for q in range(7):
-                geo[q, n] = packed[g, q]
-            mx, my, a, b, c, level = geo[0, n], geo[1, n], geo[2, n], geo[3, n], geo[4, n], geo[5, n]
-            if level < 0.0:
-                continue
-            det = max(a * c - b * b, 1e-300)
-            ey = math.sqrt(2.0 * level * a / det) + _SPAN_PAD
-            r0 = max(int(math.ceil(my - ey - 0.5 - y0)), 0)
-            r1 = min(int(math.floor(my + ey - 0.5 - y0)), rows - 1)
-            inv_a = 1.0 / a
-            for r in range(r0, r1 + 1):
-                if n >= row_limit[r]:
-                    continue
-                dy = my - (y0 + r + 0.5)
-                # 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= level, solved for dx = mx - px.
-                disc = 2.0 * a * level - det * dy * dy
-                if disc < 0.0:
-                    continue
-                centre = mx + b * dy * inv_a - x0 - 0.5
-                half = math.sqrt(disc) * inv_a + _SPAN_PAD
-                j0 = max(int(math.ceil(centre - half)), 0)
-                j1 = min(int(math.floor(centre + half)), cols - 1)
-                for jj in range(j0, j1 + 1):
-                    pix = r * TILE + jj
-                    cand[pix, n_cand[pix]] = n
-                    n_cand[pix] += 1
-
-    @njit(cache=True)
-    def chunk_scratch_kernel():
-        """A worker's ``(geo [7, CHUNK], cand [64, CHUNK], n_cand [64], row_limit [TILE])`` for
-        :func:`chunk_candidates_kernel`, shared by the forward and the backward."""
-        return (
-            np.empty((7, CHUNK), np.float64),
-            np.empty((TILE * TILE, CHUNK), np.int32),
-            np.empty(TILE * TILE, np.int64),
-            np.empty(TILE, np.int64),
-        )
-
-    @njit(cache=True)
     def n_tiles_x(width):
         return (width + TILE - 1) // TILE
 
     @njit(cache=True)
-    def sigma_kernel(geo, n, px, py):
-        """``(sigma, dx, dy)`` of chunk entry ``n`` at pixel centre ``(px, py)``; the forward and
-        the backward share it, so both take the same 1/255 decisions bit for bit."""
-        dx = geo[0, n] - px
-        dy = geo[1, n] - py
-        return 0.5 * (geo[2, n] * dx * dx + geo[4, n] * dy * dy) + geo[3, n] * dx * dy, dx, dy
+    def sigma_kernel(mx, my, a, b, c, px, py):
+        """``(sigma, dx, dy)`` of a Gaussian at pixel centre ``(px, py)``; the forward and the backward
+        share it (compiled without fast-math), so both take the same 1/255 decisions bit for bit."""
+        dx = mx - px
+        dy = my - py
+        return 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy, dx, dy
+
+    @njit(cache=True)
+    def row_span_kernel(mx, my, a, b, det, level, inv_a, y, x0, cols):
+        """The tile columns ``(j0, j1)`` (inclusive; empty if j0 > j1) where the padded ellipse
+        ``0.5 a dx^2 + b dx dy + 0.5 c dy^2 <= level`` holds on the pixel row whose centre is ``y``."""
+        dy = my - y
+        disc = 2.0 * a * level - det * dy * dy
+        if disc < 0.0:
+            return 0, -1
+        centre = mx + b * dy * inv_a - x0 - 0.5
+        half = math.sqrt(disc) * inv_a + _SPAN_PAD
+        return max(int(math.ceil(centre - half)), 0), min(int(math.floor(centre + half)), cols - 1)
+
+    @njit(cache=True)
+    def row_range_kernel(my, a, det, level, y0, rows):
+        """The tile rows ``(r0, r1)`` (inclusive) the padded ellipse reaches."""
+        ey = math.sqrt(2.0 * level * a / det) + _SPAN_PAD
+        return max(int(math.ceil(my - ey - 0.5 - y0)), 0), min(int(math.floor(my + ey - 0.5 - y0)), rows - 1)
 
     @njit(cache=True, fastmath=_VECTOR_MATH)
     def forward_tile_kernel(t, packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, scratch):
-        """Blend tile ``t`` front to back, chunk by chunk, until every pixel stopped (gsplat's forward)."""
-        geo, cand, n_cand, row_limit, acc, trans, done = scratch
+        """Blend tile ``t``: its Gaussians front to back, each over the tile pixels its ellipse covers."""
+        acc, trans, done, walked, row_live = scratch
         height, width = t_final.shape
         C = feats.shape[1]
         cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype: the channel loops stay SIMD
@@ -227,52 +188,60 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         acc[:] = 0.0
         trans[:] = 1.0
         done[:] = False
+        walked[:] = 0
+        for r in range(TILE):
+            row_live[r] = cols if r < rows else 0
         live = rows * cols
-        for r in range(rows):
-            for jj in range(cols):
-                n_walked[y0 + r, x0 + jj] = 0
-        k0, size = start, FIRST_CHUNK
-        while k0 < stop:
-            k1 = min(k0 + size, stop)
-            for r in range(rows):
-                row_limit[r] = 0
-                for jj in range(cols):
-                    if not done[r * TILE + jj]:
-                        row_limit[r] = CHUNK
-            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, row_limit, geo, cand, n_cand)
-            for r in range(rows):
-                for jj in range(cols):
+        for k in range(start, stop):
+            g = ids[k]
+            mx, my, a, b, c, level, o = (
+                packed[g, 0],
+                packed[g, 1],
+                packed[g, 2],
+                packed[g, 3],
+                packed[g, 4],
+                packed[g, 5],
+                packed[g, 6],
+            )
+            if level < 0.0:
+                continue
+            det = max(a * c - b * b, 1e-300)
+            inv_a = 1.0 / a
+            r0, r1 = row_range_kernel(my, a, det, level, y0, rows)
+            row = feature_rows[g]
+            for r in range(r0, r1 + 1):
+                if row_live[r] == 0:
+                    continue
+                py = y0 + r + 0.5
+                j0, j1 = row_span_kernel(mx, my, a, b, det, level, inv_a, py, x0, cols)
+                for jj in range(j0, j1 + 1):
                     pix = r * TILE + jj
                     if done[pix]:
                         continue
-                    px, py = x0 + jj + 0.5, y0 + r + 0.5
+                    sig, _, _ = sigma_kernel(mx, my, a, b, c, x0 + jj + 0.5, py)
+                    alpha = min(_ALPHA_MAX, o * math.exp(-sig))
+                    if alpha < _ALPHA_MIN:
+                        continue
                     T = trans[pix]
-                    for m in range(n_cand[pix]):
-                        n = cand[pix, m]
-                        sig, _, _ = sigma_kernel(geo, n, px, py)
-                        alpha = min(_ALPHA_MAX, geo[6, n] * math.exp(-sig))
-                        if alpha < _ALPHA_MIN:
-                            continue
-                        next_t = T * (1.0 - alpha)
-                        if next_t <= _T_MIN:
-                            done[pix] = True
-                            live -= 1
-                            break
-                        cast[0] = alpha * T
-                        w = cast[0]
-                        g = feature_rows[ids[k0 + n]]
-                        for ch in range(C):  # 2D indexing: a row view would count references
-                            acc[pix, ch] += w * feats[g, ch]
-                        T = next_t
-                        n_walked[y0 + r, x0 + jj] = k0 + n - start + 1  # within the tile's list
-                    trans[pix] = T
+                    next_t = T * (1.0 - alpha)
+                    if next_t <= _T_MIN:
+                        done[pix] = True
+                        live -= 1
+                        row_live[r] -= 1
+                        continue
+                    cast[0] = alpha * T
+                    w = cast[0]
+                    for ch in range(C):  # 2D indexing: a row view would count references
+                        acc[pix, ch] += w * feats[row, ch]
+                    trans[pix] = next_t
+                    walked[pix] = k - start + 1  # within the tile's list
             if live == 0:
                 break
-            k0, size = k1, min(2 * size, CHUNK)
         for r in range(rows):
             for jj in range(cols):
                 pix = r * TILE + jj
                 t_final[y0 + r, x0 + jj] = trans[pix]
+                n_walked[y0 + r, x0 + jj] = walked[pix]
                 for ch in range(C):
                     out[y0 + r, x0 + jj, ch] = acc[pix, ch]
 
@@ -282,11 +251,13 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         n_tiles = offsets.shape[0] - 1
         C = feats.shape[1]
         for w in prange(workers):
-            # the chunk's geometry and candidates, then the pixels' sums, T and stop flags
-            scratch = chunk_scratch_kernel() + (
+            # the pixels' sums, T, stop flags and walks, and each row's live pixels
+            scratch = (
                 np.empty((TILE * TILE, C), feats.dtype),
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.bool_),
+                np.empty(TILE * TILE, np.int64),
+                np.empty(TILE, np.int64),
             )
             for t in range(w, n_tiles, workers):
                 forward_tile_kernel(
@@ -297,13 +268,14 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
     def backward_tile_kernel(
         t, packed, feats, feature_rows, offsets, ids, t_final, n_walked, grad_out, grads, scratch
     ):
-        """Tile ``t`` back to front, chunk by chunk, from the furthest pixel's stop (gsplat's backward).
+        """Tile ``t``'s Gaussians back to front from the furthest pixel's stop (gsplat's backward).
 
         Each pixel recovers ``T`` in front of a Gaussian by dividing by ``1 - alpha``, starting
-        from its stored final value, and keeps one running sum of what lies behind. A chunk's
-        gradients gather in a contiguous block and go to the worker's buffers once.
+        from its stored final value, and keeps one running sum of what lies behind. A Gaussian's
+        gradients over the tile's pixels gather in scalars and one channel row, and go to the
+        worker's buffers once.
         """
-        geo, cand, n_cand, row_limit, trans, behind, local_feats, local_geo, touched = scratch
+        trans, behind, limit, row_limit, v_feat = scratch
         g_geo, g_feats = grads
         height, width = t_final.shape
         C = feats.shape[1]
@@ -312,73 +284,86 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         rows, cols = min(height - y0, TILE), min(width - x0, TILE)
         start = offsets[t]
         furthest = 0
+        for r in range(TILE):
+            row_limit[r] = 0
         for r in range(rows):
             for jj in range(cols):
-                trans[r * TILE + jj] = t_final[y0 + r, x0 + jj]
-                behind[r * TILE + jj] = 0.0
-                furthest = max(furthest, n_walked[y0 + r, x0 + jj])
-        # Back to front from the furthest walk, in chunks of CHUNK (none if nothing blended).
-        for k1 in range(start + furthest, start, -CHUNK):
-            k0 = max(k1 - CHUNK, start)
-            for r in range(rows):
-                row_limit[r] = 0
-                for jj in range(cols):  # chunk entries before the row's furthest stop
-                    row_limit[r] = max(row_limit[r], n_walked[y0 + r, x0 + jj] - (k0 - start))
-            chunk_candidates_kernel(packed, ids, k0, k1, y0, x0, rows, cols, row_limit, geo, cand, n_cand)
-            touched[:] = False
-            for r in range(rows):
-                for jj in range(cols):
+                pix = r * TILE + jj
+                trans[pix] = t_final[y0 + r, x0 + jj]
+                behind[pix] = 0.0
+                limit[pix] = n_walked[y0 + r, x0 + jj]  # list entries before the pixel's stop
+                row_limit[r] = max(row_limit[r], limit[pix])
+                furthest = max(furthest, limit[pix])
+        for n in range(furthest - 1, -1, -1):
+            g = ids[start + n]
+            mx, my, a, b, c, level, o = (
+                packed[g, 0],
+                packed[g, 1],
+                packed[g, 2],
+                packed[g, 3],
+                packed[g, 4],
+                packed[g, 5],
+                packed[g, 6],
+            )
+            if level < 0.0:
+                continue
+            det = max(a * c - b * b, 1e-300)
+            inv_a = 1.0 / a
+            r0, r1 = row_range_kernel(my, a, det, level, y0, rows)
+            row = feature_rows[g]
+            touched = False
+            v_mx = v_my = v_a = v_b = v_c = v_o = 0.0
+            for r in range(r0, r1 + 1):
+                if n >= row_limit[r]:
+                    continue
+                py = y0 + r + 0.5
+                i = y0 + r
+                j0, j1 = row_span_kernel(mx, my, a, b, det, level, inv_a, py, x0, cols)
+                for jj in range(j0, j1 + 1):
                     pix = r * TILE + jj
-                    limit = n_walked[y0 + r, x0 + jj] - (k0 - start)  # chunk entries before the stop
-                    if limit <= 0:
+                    if n >= limit[pix]:
                         continue
-                    px, py = x0 + jj + 0.5, y0 + r + 0.5
-                    i, j = y0 + r, x0 + jj
-                    T, rest = trans[pix], behind[pix]
-                    for m in range(n_cand[pix] - 1, -1, -1):
-                        n = cand[pix, m]
-                        if n >= limit:
-                            continue
-                        sig, dx, dy = sigma_kernel(geo, n, px, py)
-                        vis = math.exp(-sig)
-                        raw = geo[6, n] * vis
-                        alpha = min(_ALPHA_MAX, raw)
-                        if alpha < _ALPHA_MIN:
-                            continue
-                        ra = 1.0 / (1.0 - alpha)
-                        T *= ra  # the transmittance in front of this Gaussian
-                        cast[0] = alpha * T
-                        w = cast[0]
-                        g = feature_rows[ids[k0 + n]]
-                        if not touched[n]:
-                            touched[n] = True
-                            local_feats[n, :] = 0.0
-                            local_geo[n, :] = 0.0
-                        f_dot_g = w - w  # zero in the features' dtype
-                        for ch in range(C):  # 2D indexing: row views would count references
-                            f_dot_g += feats[g, ch] * grad_out[i, j, ch]
-                            local_feats[n, ch] += w * grad_out[i, j, ch]
-                        # dL/dalpha = T (f . G) - (sum behind of w (f . G)) / (1 - alpha); the
-                        # one scalar of the Gaussians behind (gsplat keeps their colour sum instead)
-                        v_alpha = T * f_dot_g - rest * ra
-                        rest += alpha * T * f_dot_g
-                        if raw <= _ALPHA_MAX:  # gsplat: no gradient through the clamp
-                            v_sigma = -raw * v_alpha
-                            a, b, c = geo[2, n], geo[3, n], geo[4, n]
-                            local_geo[n, 0] += v_sigma * (a * dx + b * dy)
-                            local_geo[n, 1] += v_sigma * (b * dx + c * dy)
-                            local_geo[n, 2] += 0.5 * dx * dx * v_sigma
-                            local_geo[n, 3] += dx * dy * v_sigma
-                            local_geo[n, 4] += 0.5 * dy * dy * v_sigma
-                            local_geo[n, 5] += vis * v_alpha
-                    trans[pix], behind[pix] = T, rest
-            for n in range(k1 - k0):
-                if touched[n]:
-                    g = ids[k0 + n]
-                    for ch in range(C):
-                        g_feats[feature_rows[g], ch] += local_feats[n, ch]
-                    for q in range(6):
-                        g_geo[g, q] += local_geo[n, q]
+                    j = x0 + jj
+                    sig, dx, dy = sigma_kernel(mx, my, a, b, c, j + 0.5, py)
+                    vis = math.exp(-sig)
+                    raw = o * vis
+                    alpha = min(_ALPHA_MAX, raw)
+                    if alpha < _ALPHA_MIN:
+                        continue
+                    ra = 1.0 / (1.0 - alpha)
+                    T = trans[pix] * ra  # the transmittance in front of this Gaussian
+                    trans[pix] = T
+                    cast[0] = alpha * T
+                    w = cast[0]
+                    if not touched:
+                        touched = True
+                        v_feat[:] = 0.0
+                    f_dot_g = w - w  # zero in the features' dtype
+                    for ch in range(C):  # 2D indexing: row views would count references
+                        f_dot_g += feats[row, ch] * grad_out[i, j, ch]
+                        v_feat[ch] += w * grad_out[i, j, ch]
+                    # dL/dalpha = T (f . G) - (sum behind of w (f . G)) / (1 - alpha); the
+                    # one scalar of the Gaussians behind (gsplat keeps their colour sum instead)
+                    rest = behind[pix]
+                    v_alpha = T * f_dot_g - rest * ra
+                    behind[pix] = rest + alpha * T * f_dot_g
+                    if raw <= _ALPHA_MAX:  # gsplat: no gradient through the clamp
+                        v_sigma = -raw * v_alpha
+                        v_mx += v_sigma * (a * dx + b * dy)
+                        v_my += v_sigma * (b * dx + c * dy)
+                        v_a += 0.5 * dx * dx * v_sigma
+                        v_b += dx * dy * v_sigma
+                        v_c += 0.5 * dy * dy * v_sigma
+                        v_o += vis * v_alpha
+            if touched:
+                for ch in range(C):
+                    g_feats[row, ch] += v_feat[ch]
+                g_geo[g, 0] += v_mx
+                g_geo[g, 1] += v_my
+                g_geo[g, 2] += v_a
+                g_geo[g, 3] += v_b
+                g_geo[g, 4] += v_c
+                g_geo[g, 5] += v_o
 
     @njit(parallel=True, cache=True)
     def backward_kernel(
@@ -388,13 +373,13 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         n_tiles = offsets.shape[0] - 1
         workers, C = g_feats.shape[0], feats.shape[1]
         for w in prange(workers):
-            # the chunk's geometry and candidates, the pixels' T and sums behind, the chunk's gradients
-            scratch = chunk_scratch_kernel() + (
+            # the pixels' T, sums behind and stops, each row's furthest stop, a Gaussian's feature gradient
+            scratch = (
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.float64),
-                np.empty((CHUNK, C), g_feats.dtype),
-                np.empty((CHUNK, 6), np.float64),
-                np.empty(CHUNK, np.bool_),
+                np.empty(TILE * TILE, np.int64),
+                np.empty(TILE, np.int64),
+                np.empty(C, g_feats.dtype),
             )
             grads = (g_geo[w], g_feats[w])
             for t in range(w, n_tiles, workers):  # round-robin: neighbouring tiles cost alike

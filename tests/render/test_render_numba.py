@@ -11,7 +11,7 @@ import torch
 import bevkit.render.numba_backend as numba_backend
 from bevkit.render import rasterize_sorted, select_backend
 from bevkit.render.numba_runtime import _choose_threading_layer
-from bevkit.render.rasterize_numba import CHUNK, TILE, numba_blend
+from bevkit.render.rasterize_numba import TILE, numba_blend
 
 DT = torch.float64
 
@@ -68,11 +68,11 @@ def test_features_read_through_rows_equal_a_sorted_copy_and_their_gradient_lands
         numba_blend(means2d, conics, opac, table, 20, 20)
 
 
-def test_tile_lists_longer_than_a_chunk_stop_in_later_chunks_or_never():
-    """Faint Gaussians piled on a 16 x 16 image: each tile's list spans several chunks; the
-    dense middle stops in a later chunk, the corners never stop."""
+def test_long_tile_lists_stop_late_or_never():
+    """Faint Gaussians piled on a 16 x 16 image: each tile lists hundreds; the dense middle stops
+    after hundreds of them, the corners never stop."""
     g = torch.Generator().manual_seed(5)
-    M = 3 * CHUNK
+    M = 768
     means2d = 8.0 + 2.5 * torch.randn(M, 2, generator=g, dtype=DT)
     conics = torch.tensor([0.08, 0.01, 0.06], dtype=DT).repeat(M, 1)
     opac = 0.03 + 0.05 * torch.rand(M, generator=g, dtype=DT)
@@ -86,7 +86,7 @@ def test_tile_lists_longer_than_a_chunk_stop_in_later_chunks_or_never():
     (want * weights).sum().backward()
     for name, a, b in zip(("means2d", "conics", "opacities", "features"), ins, ref, strict=True):
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10, msg=name)
-    # Each pixel's transmittance by hand: which pixels stop, and in which chunk.
+    # Each pixel's transmittance by hand: which pixels stop, and where in the list.
     py, px = torch.meshgrid(torch.arange(16, dtype=DT) + 0.5, torch.arange(16, dtype=DT) + 0.5, indexing="ij")
     dx, dy = means2d[:, 0, None, None] - px, means2d[:, 1, None, None] - py
     a, b, c = (conics[:, k, None, None] for k in range(3))
@@ -95,7 +95,7 @@ def test_tile_lists_longer_than_a_chunk_stop_in_later_chunks_or_never():
     stopped = log_t[-1] < torch.log(torch.tensor(1e-4, dtype=DT))
     first_stop = torch.argmax((log_t < torch.log(torch.tensor(1e-4, dtype=DT))).to(torch.int8), 0)
     assert stopped.any() and not stopped.all()
-    assert (first_stop[stopped] >= CHUNK).any(), "some pixel must stop after its tile's first chunk"
+    assert (first_stop[stopped] >= 256).any(), "some pixel must stop after its list's first 256 entries"
 
 
 def test_kernels_run_on_numbas_workqueue_layer_unless_the_user_names_one(monkeypatch):
