@@ -15,6 +15,8 @@ those weights once per batch as one sparse CSR matrix ``S [B * V, B * N * h * w]
 per valid (voxel, camera) pair, already divided by the voxel's camera count), so the lifting is
 the sparse product ``S @ features`` and its backward ``S^T @ grad``. Only the voxels' output
 ``[B, V, C]`` is ever held in memory, never the ``[B, N, C, Z, X, Y]`` samples of every camera.
+On CPU with numba, :func:`compiled_lift_matrix` builds the same operator and its transpose in a
+few compiled passes (``simplebev_numba.py``): with camera augmentation every step has a new rig.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from bevkit.render.sparse import csr_matrix, csr_transpose
 
 from .base import TransformInputs, TransformOutput, ViewTransform, contiguous_bev
 from .rig_cache import RigCache
+from .simplebev_numba import lift_builder_available, lift_operator_numba
 
 __all__ = [
     "SimpleBEVConfig",
@@ -37,6 +40,7 @@ __all__ = [
     "BilinearLift",
     "voxel_centers",
     "bilinear_lift_matrix",
+    "compiled_lift_matrix",
     "lift_voxels",
 ]
 
@@ -179,6 +183,25 @@ def bilinear_lift_matrix(
     return BilinearLift(matrix=matrix, camera_count=camera_count)
 
 
+def compiled_lift_matrix(
+    cameras: Cameras, feature_hw: tuple[int, int], points: Tensor, min_depth: float = 0.1, margin: float = 0.0
+) -> BilinearLift:
+    """:func:`bilinear_lift_matrix`'s operator and its transpose from the compiled builder (CPU, numba).
+
+    The same rules, entries and entry order, in a few O(pairs) passes instead of torch's
+    projection products and a sort (``simplebev_numba.py``).
+    """
+    h, w = feature_hw
+    B, N = cameras.intrinsics.shape[:2]
+    V = points.shape[-2]
+    crow, col, values, crow_t, col_t, values_t, counts = lift_operator_numba(
+        cameras.intrinsics, cameras.cam_to_ego, feature_hw, points, min_depth, margin
+    )
+    matrix = csr_matrix(crow, col, values, (B * V, B * N * h * w))
+    matrix_t = csr_matrix(crow_t, col_t, values_t, (B * N * h * w, B * V))
+    return BilinearLift(matrix=matrix, camera_count=counts, matrix_t=matrix_t)
+
+
 def _spmm(matrix: Tensor, dense: Tensor) -> Tensor:
     """``matrix @ dense`` for a CSR ``matrix``, written straight into a fresh output.
 
@@ -238,9 +261,10 @@ def lift_voxels(
     def build() -> BilinearLift:
         with torch.no_grad():  # the sampling weights depend on the cameras only
             points = voxel_centers(grid, z_levels, z_bounds, device=features.device, dtype=dtype).view(-1, 3)
-            lift = bilinear_lift_matrix(
-                cameras.to(device=features.device, dtype=dtype), (h, w), points, min_depth
-            )
+            rig = cameras.to(device=features.device, dtype=dtype)
+            if features.device.type == "cpu" and lift_builder_available(dtype):
+                return compiled_lift_matrix(rig, (h, w), points, min_depth)
+            lift = bilinear_lift_matrix(rig, (h, w), points, min_depth)
             lift.transposed()  # built once per rig here, not in every backward
         return lift
 
