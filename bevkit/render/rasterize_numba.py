@@ -14,7 +14,7 @@ CUDA kernels rather than like the torch backend's sparse products:
 2. **Forward**, parallel over tiles: a tile takes its Gaussians front to back, and cuts each
    one's padded ellipse into one exact column span per tile row; the pixels of the spans that
    have not stopped blend it (float64 transmittance, early stop). So a pixel evaluates only the
-   Gaussians that can reach it (in BEV scenes about 56 of a tile's ~870), in the order gsplat's
+   Gaussians that can reach it (in the 40k BEV scene about 56 of a tile's ~500), in the order gsplat's
    per-pixel loop does, while the Gaussian's parameters and feature row stay in registers and
    L1 over its pixels. Rows whose pixels all stopped are skipped; the tile ends when every pixel
    stopped. A pixel keeps its final ``T`` and how far along the tile's list it blended.
@@ -53,7 +53,10 @@ except ImportError:  # pragma: no cover - exercised through bevkit.render.api's 
 
 __all__ = ["TILE", "numba_blend", "NumbaBlend"]
 
-TILE = 8
+# gsplat's tile size. Measured against 8 on the 40k BEV scene (kernels alone, 2 threads, four
+# alternating pairs): the backward 60-84 ms against 85-93 ms, the forward about the same; a
+# Gaussian then meets about 1.7x fewer tiles, so fewer per-tile span cuts and gradient flushes.
+TILE = 16
 _ALPHA_MIN = 1.0 / 255.0
 _ALPHA_MAX = 0.999
 _T_MIN = 1e-4
