@@ -12,8 +12,8 @@ Here the same operator comes from three passes, each O(pairs):
 1. per voxel (parallel): project it into each camera, count the cameras that see it;
 2. per voxel (parallel), after a prefix sum of the counts: write its row, four bilinear corners
    per camera that sees it, in camera order, weights divided by the count;
-3. the transpose by a counting sort on the columns (a histogram, a prefix sum and one stable
-   fill in row order, serial: the same entry order as the stable sort).
+3. the transpose by a counting sort on the columns (per block of rows, in parallel: a histogram,
+   a prefix sum, and a fill in row order; the same entry order as the stable sort).
 
 The rules and the entry order are :func:`bilinear_lift_matrix`'s. The arithmetic is float64 and
 the weights are stored in the operator's dtype, so the weights agree with the torch builder to
@@ -29,7 +29,7 @@ import warnings
 import numpy as np
 import torch
 
-from bevkit.render.numba_runtime import as_numpy, kernel_call
+from bevkit.render.numba_runtime import as_numpy, kernel_call, prefaulted, workers
 
 try:
     import numba
@@ -46,34 +46,33 @@ _READY: set[torch.dtype] = set()
 if numba is not None:
 
     @njit(cache=True)
-    def _sample(ego_to_cam, K, b, n, p0, p1, p2, min_depth, margin, h, w):
-        """``(valid, pu, pv)``: the voxel ``p`` in camera ``(b, n)``, pixel-index coordinates
-        (centres at integers) of its sample, and whether the camera sees it."""
-        T = ego_to_cam
-        x = T[b, n, 0, 0] * p0 + T[b, n, 0, 1] * p1 + T[b, n, 0, 2] * p2 + T[b, n, 0, 3]
-        y = T[b, n, 1, 0] * p0 + T[b, n, 1, 1] * p1 + T[b, n, 1, 2] * p2 + T[b, n, 1, 3]
-        z = T[b, n, 2, 0] * p0 + T[b, n, 2, 1] * p1 + T[b, n, 2, 2] * p2 + T[b, n, 2, 3]
+    def _sample(cams, bn, p0, p1, p2, min_depth, margin, h, w):
+        """``(valid, pu, pv)``: the voxel ``p`` in camera ``bn`` (``b * N + n``), pixel-index
+        coordinates (centres at integers) of its sample, and whether the camera sees it.
+
+        ``cams[bn]`` is ``K [R | t]`` row-major (12) then the depth row ``[R | t][2]`` (4).
+        """
+        c = cams
+        z = c[bn, 12] * p0 + c[bn, 13] * p1 + c[bn, 14] * p2 + c[bn, 15]
         zc = max(z, 1e-6)
-        u = (K[b, n, 0, 0] * x + K[b, n, 0, 1] * y + K[b, n, 0, 2] * z) / zc
-        v = (K[b, n, 1, 0] * x + K[b, n, 1, 1] * y + K[b, n, 1, 2] * z) / zc
+        u = (c[bn, 0] * p0 + c[bn, 1] * p1 + c[bn, 2] * p2 + c[bn, 3]) / zc
+        v = (c[bn, 4] * p0 + c[bn, 5] * p1 + c[bn, 6] * p2 + c[bn, 7]) / zc
         valid = z > min_depth and margin <= u <= w - margin and margin <= v <= h - margin
         return valid, u - 0.5, v - 0.5
 
     @njit(parallel=True, cache=True)
-    def count_kernel(ego_to_cam, K, points, min_depth, margin, h, w, counts):
+    def count_kernel(cams, points, min_depth, margin, h, w, counts):
         """``counts [B, V]``: the cameras that see each voxel; ``points`` is ``[B or 1, V, 3]``."""
-        B, N = K.shape[0], K.shape[1]
-        V = counts.shape[1]
+        B, V = counts.shape
+        N = cams.shape[0] // B
         for row in prange(B * V):
             b, i = row // V, row % V
             pb = b if points.shape[0] > 1 else 0
             c = 0
             for n in range(N):
                 valid, _, _ = _sample(
-                    ego_to_cam,
-                    K,
-                    b,
-                    n,
+                    cams,
+                    b * N + n,
                     points[pb, i, 0],
                     points[pb, i, 1],
                     points[pb, i, 2],
@@ -87,10 +86,10 @@ if numba is not None:
             counts[b, i] = c
 
     @njit(parallel=True, cache=True)
-    def fill_kernel(ego_to_cam, K, points, min_depth, margin, h, w, counts, crow, col, values):
+    def fill_kernel(cams, points, min_depth, margin, h, w, counts, crow, col, values):
         """Row ``b * V + v``: four corners per camera that sees the voxel, in camera order."""
-        B, N = K.shape[0], K.shape[1]
-        V = counts.shape[1]
+        B, V = counts.shape
+        N = cams.shape[0] // B
         for row in prange(B * V):
             b, i = row // V, row % V
             pb = b if points.shape[0] > 1 else 0
@@ -100,10 +99,8 @@ if numba is not None:
             k = crow[row]
             for n in range(N):
                 valid, pu, pv = _sample(
-                    ego_to_cam,
-                    K,
-                    b,
-                    n,
+                    cams,
+                    b * N + n,
                     points[pb, i, 0],
                     points[pb, i, 1],
                     points[pb, i, 2],
@@ -127,22 +124,35 @@ if numba is not None:
                     values[k] = weight * share
                     k += 1
 
-    @njit(cache=True)
-    def transpose_kernel(crow, col, values, n_cols, crow_t, col_t, values_t):
-        """The transpose as CSR by a counting sort on the columns, stable (entries keep row order)."""
-        for c in range(n_cols + 1):
-            crow_t[c] = 0
-        for k in range(col.shape[0]):
-            crow_t[col[k] + 1] += 1
+    @njit(parallel=True, cache=True)
+    def transpose_kernel(crow, col, values, n_cols, crow_t, col_t, values_t, blocks):
+        """The transpose as CSR by a counting sort on the columns, stable (entries keep row order).
+
+        The rows are cut into ``blocks`` consecutive ranges, one per worker: each counts its
+        columns, the counts give every (block, column) its start, and each fills its entries in
+        row order, so block ``k``'s entries of a column follow block ``k - 1``'s.
+        """
+        n_rows = crow.shape[0] - 1
+        hist = np.zeros((blocks, n_cols), np.int64)
+        for k in prange(blocks):
+            for r in range(k * n_rows // blocks, (k + 1) * n_rows // blocks):
+                for e in range(crow[r], crow[r + 1]):
+                    hist[k, col[e]] += 1
+        crow_t[0] = 0
         for c in range(n_cols):
-            crow_t[c + 1] += crow_t[c]
-        fill = crow_t[:-1].copy()
-        for r in range(crow.shape[0] - 1):
-            for k in range(crow[r], crow[r + 1]):
-                c = col[k]
-                col_t[fill[c]] = r
-                values_t[fill[c]] = values[k]
-                fill[c] += 1
+            total = crow_t[c]
+            for k in range(blocks):  # hist becomes each (block, column)'s first slot
+                count = hist[k, c]
+                hist[k, c] = total
+                total += count
+            crow_t[c + 1] = total
+        for k in prange(blocks):
+            for r in range(k * n_rows // blocks, (k + 1) * n_rows // blocks):
+                for e in range(crow[r], crow[r + 1]):
+                    c = col[e]
+                    col_t[hist[k, c]] = r
+                    values_t[hist[k, c]] = values[e]
+                    hist[k, c] += 1
 
 
 def lift_operator_numba(intrinsics, cam_to_ego, feature_hw, points, min_depth: float, margin: float = 0.0):
@@ -153,29 +163,38 @@ def lift_operator_numba(intrinsics, cam_to_ego, feature_hw, points, min_depth: f
         feature_hw: ``(h, w)``; points: ``[V, 3]`` or ``[B, V, 3]`` ego points, in the operator's dtype.
 
     Returns:
-        ``(crow, col, values, crow_t, col_t, values_t, camera_count [B, V])`` as tensors (int64
-        indices, values in ``points``' dtype).
+        ``(crow, col, values, crow_t, col_t, values_t, camera_count [B, V])`` as tensors (int32
+        indices where they fit, else int64; values in ``points``' dtype).
     """
     from bevkit.geometry import invert_rigid
 
     h, w = feature_hw
     B, N = intrinsics.shape[:2]
     pts = as_numpy(points.to(torch.float64)).reshape(-1 if points.dim() == 3 else 1, points.shape[-2], 3)
-    ego_to_cam = as_numpy(invert_rigid(cam_to_ego.to(torch.float64)))
-    K = as_numpy(intrinsics.to(torch.float64))
+    ego_to_cam = invert_rigid(cam_to_ego.to(torch.float64))[..., :3, :]  # [B, N, 3, 4]
+    # Per camera: K [R | t] (12 numbers) and the depth row (4), one contiguous row each.
+    cams = as_numpy(
+        torch.cat([intrinsics.to(torch.float64) @ ego_to_cam, ego_to_cam[..., 2:, :]], dim=-2).reshape(
+            B * N, 16
+        )
+    )
     V = pts.shape[1]
     counts = np.empty((B, V), np.int64)
     with kernel_call():
-        count_kernel(ego_to_cam, K, pts, float(min_depth), float(margin), h, w, counts)
-    crow = np.zeros(B * V + 1, np.int64)
+        count_kernel(cams, pts, float(min_depth), float(margin), h, w, counts)
+    nnz, n_cols = 4 * int(counts.sum()), B * N * h * w
+    # int32 indices where they fit (MKL takes them): half the index bytes to write and to read.
+    index = np.int32 if max(nnz, n_cols, B * V) < 2**31 - 1 else np.int64
+    crow = np.zeros(B * V + 1, index)
     np.cumsum(4 * counts.reshape(-1), out=crow[1:])
-    nnz, n_cols = int(crow[-1]), B * N * h * w
     np_dtype = torch.empty(0, dtype=points.dtype).numpy().dtype
-    col, values = np.empty(nnz, np.int64), np.empty(nnz, np_dtype)
-    col_t, values_t, crow_t = np.empty(nnz, np.int64), np.empty(nnz, np_dtype), np.empty(n_cols + 1, np.int64)
+    # Filled here, single-threaded: two kernel threads faulting fresh pages in at once are slow.
+    col, values = prefaulted(nnz, index), prefaulted(nnz, np_dtype)
+    col_t, values_t, crow_t = prefaulted(nnz, index), prefaulted(nnz, np_dtype), np.empty(n_cols + 1, index)
     with kernel_call():
-        fill_kernel(ego_to_cam, K, pts, float(min_depth), float(margin), h, w, counts, crow, col, values)
-    transpose_kernel(crow, col, values, n_cols, crow_t, col_t, values_t)
+        fill_kernel(cams, pts, float(min_depth), float(margin), h, w, counts, crow, col, values)
+    with kernel_call():
+        transpose_kernel(crow, col, values, n_cols, crow_t, col_t, values_t, workers())
     arrays = (crow, col, values, crow_t, col_t, values_t, counts)
     return tuple(torch.from_numpy(a) for a in arrays)
 

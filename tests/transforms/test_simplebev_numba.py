@@ -32,8 +32,8 @@ def test_compiled_operator_equals_the_torch_one(rig_factory, per_item, margin):
     assert torch.equal(got.camera_count, want.camera_count) and int(want.camera_count.max()) >= 2
     for a, b in ((got.matrix, want.matrix), (got.matrix_t, want.transposed())):
         assert a.shape == b.shape
-        assert torch.equal(a.crow_indices(), b.crow_indices())
-        assert torch.equal(a.col_indices(), b.col_indices())  # same entries in the same order
+        assert torch.equal(a.crow_indices().long(), b.crow_indices())
+        assert torch.equal(a.col_indices().long(), b.col_indices())  # same entries in the same order
         torch.testing.assert_close(a.values(), b.values(), rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(_dense(got.matrix_t), _dense(got.matrix).T)
 
