@@ -178,6 +178,26 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         ey = math.sqrt(2.0 * level * a / det) + _SPAN_PAD
         return max(int(math.ceil(my - ey - 0.5 - y0)), 0), min(int(math.floor(my + ey - 0.5 - y0)), rows - 1)
 
+    @njit(cache=True)
+    def gaussian_in_tile_kernel(packed, g, y0, rows):
+        """Packed Gaussian ``g``'s ``(mx, my, a, b, c, level, o)``, ``det``, ``1 / a`` and the tile
+        rows ``(r0, r1)`` its padded ellipse reaches (none, ``r0 > r1``, if it never reaches 1/255)."""
+        mx, my, a, b, c, level, o = (
+            packed[g, 0],
+            packed[g, 1],
+            packed[g, 2],
+            packed[g, 3],
+            packed[g, 4],
+            packed[g, 5],
+            packed[g, 6],
+        )
+        det = max(a * c - b * b, 1e-300)
+        inv_a = 1.0 / a
+        if level < 0.0:
+            return mx, my, a, b, c, level, o, det, inv_a, 0, -1
+        r0, r1 = row_range_kernel(my, a, det, level, y0, rows)
+        return mx, my, a, b, c, level, o, det, inv_a, r0, r1
+
     @njit(cache=True, fastmath=_VECTOR_MATH)
     def forward_tile_kernel(t, packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, scratch):
         """Blend tile ``t``: its Gaussians front to back, each over the tile pixels its ellipse covers."""
@@ -197,20 +217,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         live = rows * cols
         for k in range(start, stop):
             g = ids[k]
-            mx, my, a, b, c, level, o = (
-                packed[g, 0],
-                packed[g, 1],
-                packed[g, 2],
-                packed[g, 3],
-                packed[g, 4],
-                packed[g, 5],
-                packed[g, 6],
-            )
-            if level < 0.0:
-                continue
-            det = max(a * c - b * b, 1e-300)
-            inv_a = 1.0 / a
-            r0, r1 = row_range_kernel(my, a, det, level, y0, rows)
+            mx, my, a, b, c, level, o, det, inv_a, r0, r1 = gaussian_in_tile_kernel(packed, g, y0, rows)
             row = feature_rows[g]
             for r in range(r0, r1 + 1):
                 if row_live[r] == 0:
@@ -299,20 +306,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 furthest = max(furthest, limit[pix])
         for n in range(furthest - 1, -1, -1):
             g = ids[start + n]
-            mx, my, a, b, c, level, o = (
-                packed[g, 0],
-                packed[g, 1],
-                packed[g, 2],
-                packed[g, 3],
-                packed[g, 4],
-                packed[g, 5],
-                packed[g, 6],
-            )
-            if level < 0.0:
-                continue
-            det = max(a * c - b * b, 1e-300)
-            inv_a = 1.0 / a
-            r0, r1 = row_range_kernel(my, a, det, level, y0, rows)
+            mx, my, a, b, c, level, o, det, inv_a, r0, r1 = gaussian_in_tile_kernel(packed, g, y0, rows)
             row = feature_rows[g]
             touched = False
             v_mx = v_my = v_a = v_b = v_c = v_o = 0.0

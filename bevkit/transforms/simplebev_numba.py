@@ -46,12 +46,15 @@ _READY: set[torch.dtype] = set()
 if numba is not None:
 
     @njit(cache=True)
-    def _sample(cams, bn, p0, p1, p2, min_depth, margin, h, w):
-        """``(valid, pu, pv)``: the voxel ``p`` in camera ``bn`` (``b * N + n``), pixel-index
-        coordinates (centres at integers) of its sample, and whether the camera sees it.
+    def _sample(cams, points, b, i, n, N, min_depth, margin, h, w):
+        """``(valid, pu, pv)``: voxel ``i`` of item ``b`` (``points [B or 1, V, 3]``) in camera ``n``,
+        pixel-index coordinates (centres at integers) of its sample, and whether the camera sees it.
 
-        ``cams[bn]`` is ``K [R | t]`` row-major (12) then the depth row ``[R | t][2]`` (4).
+        ``cams[b * N + n]`` is ``K [R | t]`` row-major (12) then the depth row ``[R | t][2]`` (4).
         """
+        pb = b if points.shape[0] > 1 else 0
+        p0, p1, p2 = points[pb, i, 0], points[pb, i, 1], points[pb, i, 2]
+        bn = b * N + n
         c = cams
         z = c[bn, 12] * p0 + c[bn, 13] * p1 + c[bn, 14] * p2 + c[bn, 15]
         zc = max(z, 1e-6)
@@ -67,20 +70,9 @@ if numba is not None:
         N = cams.shape[0] // B
         for row in prange(B * V):
             b, i = row // V, row % V
-            pb = b if points.shape[0] > 1 else 0
             c = 0
             for n in range(N):
-                valid, _, _ = _sample(
-                    cams,
-                    b * N + n,
-                    points[pb, i, 0],
-                    points[pb, i, 1],
-                    points[pb, i, 2],
-                    min_depth,
-                    margin,
-                    h,
-                    w,
-                )
+                valid, _, _ = _sample(cams, points, b, i, n, N, min_depth, margin, h, w)
                 if valid:
                     c += 1
             counts[b, i] = c
@@ -92,23 +84,12 @@ if numba is not None:
         N = cams.shape[0] // B
         for row in prange(B * V):
             b, i = row // V, row % V
-            pb = b if points.shape[0] > 1 else 0
             if counts[b, i] == 0:
                 continue
             share = 1.0 / counts[b, i]
             k = crow[row]
             for n in range(N):
-                valid, pu, pv = _sample(
-                    cams,
-                    b * N + n,
-                    points[pb, i, 0],
-                    points[pb, i, 1],
-                    points[pb, i, 2],
-                    min_depth,
-                    margin,
-                    h,
-                    w,
-                )
+                valid, pu, pv = _sample(cams, points, b, i, n, N, min_depth, margin, h, w)
                 if not valid:
                     continue
                 u0, v0 = math.floor(pu), math.floor(pv)
