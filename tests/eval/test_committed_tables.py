@@ -30,7 +30,13 @@ from bevkit.eval.results import RESULT_SCHEMA, validate_result
 from bevkit.eval.tables.model import BEST_RULE
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "results"
-FOLDERS = [DOCS, DOCS / "best-val", DOCS / "splat2bev-without-reconstruction", DOCS / "ablation-splat2bev"]
+FOLDERS = [
+    DOCS,
+    DOCS / "best-val",
+    DOCS / "splat2bev-without-reconstruction",
+    DOCS / "ablation-splat2bev",
+    DOCS / "ablation-splat2bev" / "best-val",
+]
 FORMATS = ("txt", "md", "csv", "tex")
 # What tables printed before the threshold rule, the budget and the best-marking rule were.
 _OLD_LEGEND = (
