@@ -7,9 +7,10 @@ The rules are :func:`bevkit.render.projection.project_gaussians`' (gsplat 1.5.3'
 ``3.33``-sigma box and the culling. The backward is written out by hand (the chain rule of the
 same expressions, as gsplat's ``fully_fused_projection_bwd`` does) and runs per Gaussian too.
 
-Why it exists: at 40k Gaussians the torch projection is about sixty small tensor ops forward
-and as many again backward, about 20 ms of a 40k BEV step on one core, where one compiled pass
-takes well under a millisecond (``docs/rasteriser.md``). It computes in float64 whatever the
+Why it exists: the torch projection is dozens of small tensor ops forward and as many again
+backward; on the 40k BEV scene they took 43 ms forward plus backward on one core (a busy
+machine), where these kernels take 2.2 ms forward and 2.8 ms backward at 2 threads
+(``docs/rasteriser.md``). It computes in float64 whatever the
 input dtype and stores in the input's dtype, so in float32 it is slightly more precise than the
 torch projection, which it equals to float32 rounding; in float64 it equals it to 1e-12.
 
