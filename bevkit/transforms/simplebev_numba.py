@@ -29,6 +29,7 @@ import warnings
 import numpy as np
 import torch
 
+from bevkit.geometry import invert_rigid
 from bevkit.render.numba_runtime import as_numpy, kernel_call, prefaulted, workers
 
 try:
@@ -147,8 +148,6 @@ def lift_operator_numba(intrinsics, cam_to_ego, feature_hw, points, min_depth: f
         ``(crow, col, values, crow_t, col_t, values_t, camera_count [B, V])`` as tensors (int32
         indices where they fit, else int64; values in ``points``' dtype).
     """
-    from bevkit.geometry import invert_rigid
-
     h, w = feature_hw
     B, N = intrinsics.shape[:2]
     pts = as_numpy(points.to(torch.float64)).reshape(-1 if points.dim() == 3 else 1, points.shape[-2], 3)
