@@ -11,6 +11,8 @@ Run: .venv/bin/pytest benchmarks/test_bench_transforms.py --benchmark-enable -q
   in every camera.
 * The same two on a new rig every call (``test_bench_lifting_on_a_new_rig_each_call``): what
   training with camera augmentation costs them, their per-rig caches never hitting.
+* PointBeV's per-batch sampling operator, from the torch builder and the compiled one
+  (``test_bench_pointbev_operator_build``).
 * Every registered transform (plugins included) behind the same backbone at 224x480, batch 1:
   the transform's forward latency and peak memory, the whole BEVModel's, and the training-step
   time of the whole BEVModel.
@@ -297,6 +299,27 @@ def test_bench_lifting_on_a_new_rig_each_call(benchmark, transform):
             features.grad = None
 
     benchmark.pedantic(run, rounds=5, warmup_rounds=1)
+
+
+@pytest.mark.parametrize("pillars", [2500, 40000])
+@pytest.mark.parametrize("builder", ["torch", "compiled"])
+def test_bench_pointbev_operator_build(benchmark, builder, pillars):
+    """PointBeV's per-batch sampling operator and its transpose at 224x480 (28 x 60 features), 8
+    points per pillar at random cells: 2500 pillars is a training pass, 40000 the dense inference."""
+    from bevkit.transforms.pointbev import pillar_points
+    from bevkit.transforms.simplebev import bilinear_lift_matrix, compiled_lift_matrix
+
+    cams = nuscenes_rig(224, 480).scaled(8)
+    cells = torch.randperm(GRID.shape[0] * GRID.shape[1], generator=torch.Generator().manual_seed(0))
+    points = pillar_points(GRID, cells[:pillars][None], (-3.375, 5.375), 8).view(1, -1, 3)
+    if builder == "torch":
+        benchmark.pedantic(
+            lambda: bilinear_lift_matrix(cams, (28, 60), points, 0.0, 0.5).transposed(), rounds=7
+        )
+    else:
+        benchmark.pedantic(
+            lambda: compiled_lift_matrix(cams, (28, 60), points, 0.0, 0.5), rounds=7, warmup_rounds=1
+        )
 
 
 # ---------------------------------------------------------------- whole transforms, 224x480

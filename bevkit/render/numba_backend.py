@@ -10,54 +10,33 @@ where it cannot run is a one-line ``ValueError``.
 from __future__ import annotations
 
 import importlib.util
-import warnings
 
 import torch
+
+from .numba_runtime import KernelProbe
 
 __all__ = ["numba_available", "numba_blend", "numba_project", "numba_usable", "require_numba"]
 
 
+def _probe_kernels(dtype: torch.dtype) -> None:
+    """A one-pixel blend and the fused projection of one Gaussian, forward and backward."""
+    from .rasterize_numba import numba_blend
+
+    means2d = torch.full((1, 2), 0.5, dtype=dtype, requires_grad=True)
+    conics = torch.tensor([[1.0, 0.0, 1.0]], dtype=dtype)
+    opac = torch.full((1,), 0.5, dtype=dtype)
+    numba_blend(means2d, conics, opac, torch.ones(1, 1, dtype=dtype), 1, 1).sum().backward()
+    means = torch.zeros(1, 3, dtype=dtype, requires_grad=True)
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=dtype)
+    _warm_up_projection(means, quats, torch.ones(1, 3, dtype=dtype)).backward()
+
+
+PROBE = KernelProbe("bevkit.render: the compiled numba backend", "the torch backend", _probe_kernels)
+
+
 def numba_available() -> bool:
     """Whether the compiled CPU backend can run: numba installed and not found broken in this process."""
-    return _NUMBA_BROKEN is None and importlib.util.find_spec("numba") is not None
-
-
-# Why the compiled backend failed in this process (it is then skipped by "auto"), or None.
-_NUMBA_BROKEN: str | None = None
-_NUMBA_READY: set[torch.dtype] = set()
-
-
-def _numba_ready(dtype: torch.dtype) -> bool:
-    """Compile (or load from numba's disk cache) the kernels for ``dtype`` once, forward and backward.
-
-    A broken install must never break a render: the first failure is one warning line, and
-    "auto" uses the torch backend from then on.
-    """
-    global _NUMBA_BROKEN
-    if dtype in _NUMBA_READY:
-        return True
-    if _NUMBA_BROKEN is not None:
-        return False
-    try:
-        from .rasterize_numba import numba_blend
-
-        with torch.enable_grad():  # the first render may come under no_grad (evaluation)
-            means2d = torch.full((1, 2), 0.5, dtype=dtype, requires_grad=True)
-            conics = torch.tensor([[1.0, 0.0, 1.0]], dtype=dtype)
-            opac = torch.full((1,), 0.5, dtype=dtype)
-            numba_blend(means2d, conics, opac, torch.ones(1, 1, dtype=dtype), 1, 1).sum().backward()
-            means = torch.zeros(1, 3, dtype=dtype, requires_grad=True)
-            quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=dtype)
-            _warm_up_projection(means, quats, torch.ones(1, 3, dtype=dtype)).backward()
-    except Exception as exc:  # noqa: BLE001 - any failure of the optional backend means "use torch"
-        _NUMBA_BROKEN = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        warnings.warn(
-            f"bevkit.render: the compiled numba backend failed ({_NUMBA_BROKEN}); using the torch backend",
-            stacklevel=3,
-        )
-        return False
-    _NUMBA_READY.add(dtype)
-    return True
+    return PROBE.broken is None and importlib.util.find_spec("numba") is not None
 
 
 def _warm_up_projection(means, quats, scales) -> torch.Tensor:
@@ -75,15 +54,14 @@ def _warm_up_projection(means, quats, scales) -> torch.Tensor:
 
 def numba_usable(dtype: torch.dtype) -> bool:
     """For "auto" on CPU: numba installed and working; a missing install is one warning line per process."""
-    global _NUMBA_BROKEN
-    if _NUMBA_BROKEN is None and importlib.util.find_spec("numba") is None:
-        _NUMBA_BROKEN = "numba is not installed"
-        warnings.warn(
+    if PROBE.broken is None and importlib.util.find_spec("numba") is None:
+        PROBE.mark_broken(
+            "numba is not installed",
             "bevkit.render: numba is not installed, so CPU renders use the slower torch backend; "
             "pip install numba to get the compiled one",
-            stacklevel=4,
+            stacklevel=3,
         )
-    return numba_available() and _numba_ready(dtype)
+    return numba_available() and PROBE.ready(dtype, stacklevel=4)
 
 
 def require_numba(device: torch.device, dtype: torch.dtype, cpu_float: bool) -> str:
@@ -94,8 +72,8 @@ def require_numba(device: torch.device, dtype: torch.dtype, cpu_float: bool) -> 
         )
     if importlib.util.find_spec("numba") is None:
         raise ValueError("backend='numba' needs the numba package: pip install numba, or use backend='torch'")
-    if not _numba_ready(dtype):
-        raise ValueError(f"backend='numba' failed in this process ({_NUMBA_BROKEN}); use backend='torch'")
+    if not PROBE.ready(dtype, stacklevel=4):
+        raise ValueError(f"backend='numba' failed in this process ({PROBE.broken}); use backend='torch'")
     return "numba"
 
 

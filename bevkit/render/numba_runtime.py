@@ -1,4 +1,5 @@
-"""What every numba kernel call in bevkit shares: one lock, torch's thread count, a worker cap.
+"""What every numba kernel in bevkit shares: one lock, torch's thread count, a worker cap, and
+the one-time check that decides between a compiled kernel and its torch fallback.
 
 numba's "workqueue" threading layer (the one bevkit picks, below) aborts the process when two
 Python threads run parallel kernels at once, so every parallel kernel of bevkit (the
@@ -11,6 +12,11 @@ pool beside torch's, and on the 2-core dev machine a kernel called between torch
 1.4x slower under it (the rasteriser's backward 191 ms against 134 ms in back-to-back runs of
 the same step; docs/rasteriser.md). The lock already makes workqueue's one limit, no
 concurrent launches, harmless.
+
+Every compiled path (the rasteriser, LSS's interval pooling, Simple-BEV's operator builder) is
+optional: a :class:`KernelProbe` runs it once per dtype on a tiny input, and a failure (a broken
+numba or LLVM) is one warning line, after which the caller takes its torch path for the rest of
+the process. A slow kernel is never worth a failed training run.
 """
 
 from __future__ import annotations
@@ -18,11 +24,13 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+import warnings
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
-__all__ = ["MAX_WORKERS", "as_numpy", "kernel_call", "prefaulted", "workers"]
+__all__ = ["MAX_WORKERS", "KernelProbe", "as_numpy", "kernel_call", "prefaulted", "workers"]
 
 # Kernels keep one gradient buffer per worker: cap the count so many-core machines stay bounded.
 MAX_WORKERS = 8
@@ -68,3 +76,44 @@ def prefaulted(shape, dtype, fill=0) -> np.ndarray:
     out = np.empty(shape, dtype)
     out.fill(fill)
     return out
+
+
+class KernelProbe:
+    """Whether one optional compiled kernel works in this process, checked once per dtype.
+
+    ``probe(dtype)`` runs the kernel on a tiny input, forward and backward (under
+    ``enable_grad``: the first call may come during evaluation); it compiles the kernels or loads
+    them from numba's disk cache. The first failure is one warning line, ``"<what> failed
+    (<exception's first line>); using <fallback>"``, and :meth:`ready` is False from then on.
+    """
+
+    def __init__(self, what: str, fallback: str, probe: Callable[[torch.dtype], object]):
+        self.what, self.fallback, self._probe = what, fallback, probe
+        self.broken: str | None = None  # why the kernel is not used in this process, or None
+        self.ready_dtypes: set[torch.dtype] = set()
+
+    def ready(self, dtype: torch.dtype, stacklevel: int = 2) -> bool:
+        """True when the kernel ran for ``dtype``; False (one warning, the first time) if it failed.
+
+        ``stacklevel`` counts from the caller of :meth:`ready`, as :func:`warnings.warn`'s does.
+        """
+        if self.broken is not None:
+            return False
+        if dtype in self.ready_dtypes:
+            return True
+        try:
+            with torch.enable_grad():
+                self._probe(dtype)
+        except Exception as exc:  # noqa: BLE001 - any failure of an optional kernel means "use torch"
+            first_line = str(exc).splitlines()[0] if str(exc) else ""
+            self.mark_broken(f"{type(exc).__name__}: {first_line}", stacklevel=stacklevel + 1)
+            return False
+        self.ready_dtypes.add(dtype)
+        return True
+
+    def mark_broken(self, reason: str, message: str | None = None, stacklevel: int = 2) -> None:
+        """Record ``reason`` and warn once: ``message``, or the standard failure line."""
+        self.broken = reason
+        warnings.warn(
+            message or f"{self.what} failed ({reason}); using {self.fallback}", stacklevel=stacklevel + 1
+        )

@@ -20,14 +20,13 @@ and gradients, ``tests/transforms/test_lss_intervals.py``).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from bevkit.render.numba_runtime import as_numpy, kernel_call, prefaulted, workers
+from bevkit.render.numba_runtime import KernelProbe, as_numpy, kernel_call, prefaulted, workers
 
 from .rig_cache import RigCache
 
@@ -43,35 +42,22 @@ CACHE = RigCache(size=8)
 _VECTOR_MATH = {"reassoc", "contract"}
 
 
-_BROKEN: str | None = None
-_READY: set[torch.dtype] = set()
+def _probe_pooling(dtype: torch.dtype) -> None:
+    """A one-point pool (one point in the one cell of a 1 x 1 x 1 grid), forward and backward."""
+    one = np.zeros(1, np.int64)
+    iv = PoolingIntervals(one, np.array([0, 1]), one, np.array([0, 1]), (1, 1, 1, 1))
+    weights = torch.ones(1, 1, dtype=dtype, requires_grad=True)
+    interval_pool(weights, torch.ones(1, 1, dtype=dtype), iv).sum().backward()
+
+
+PROBE = KernelProbe("bevkit: LSS's compiled interval pooling", "torch's", _probe_pooling)
 
 
 def intervals_available(dtype: torch.dtype = torch.float32) -> bool:
-    """Whether the compiled interval pooling runs here for ``dtype``: numba installed and working.
-
-    The first call per dtype compiles (or loads from numba's cache) and runs a one-point pool,
-    forward and backward; a failure is one warning line, and LSS keeps its torch pooling.
-    """
-    global _BROKEN
-    if numba is None or _BROKEN is not None:
-        return False
-    if dtype in _READY:
-        return True
-    try:
-        one = np.zeros(1, np.int64)  # one point in the one cell of a 1 x 1 x 1 grid
-        iv = PoolingIntervals(one, np.array([0, 1]), one, np.array([0, 1]), (1, 1, 1, 1))
-        with torch.enable_grad():  # the first pool may come under no_grad (evaluation)
-            weights = torch.ones(1, 1, dtype=dtype, requires_grad=True)
-            interval_pool(weights, torch.ones(1, 1, dtype=dtype), iv).sum().backward()
-    except Exception as exc:  # noqa: BLE001 - a broken optional kernel means "use torch"
-        _BROKEN = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        warnings.warn(
-            f"bevkit: LSS's compiled interval pooling failed ({_BROKEN}); using torch's", stacklevel=3
-        )
-        return False
-    _READY.add(dtype)
-    return True
+    """Whether the compiled interval pooling runs here for ``dtype``: numba installed and working
+    (:class:`~bevkit.render.numba_runtime.KernelProbe`: a failure is one warning line, and LSS
+    keeps its torch pooling)."""
+    return numba is not None and PROBE.ready(dtype, stacklevel=3)
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,9 @@ and ``configs/model/PointBeV.yaml``):
   map is sampled bilinearly where the camera sees it (camera z > 0 and the point between the
   outermost pixel centres), then averaged over those cameras. The authors' CUDA op samples only
   the valid (point, camera) pairs; here the same pairs are the rows of one sparse matrix, Simple-
-  BEV's :func:`~bevkit.transforms.simplebev.bilinear_lift_matrix`, so memory grows with the
-  points sampled, not with the grid;
+  BEV's :func:`~bevkit.transforms.simplebev.bilinear_lift_matrix` (built by the compiled builder
+  on CPU, :func:`~bevkit.transforms.simplebev.lift_matrix`), so memory grows with the points
+  sampled, not with the grid;
 * **coordinate embedding**: a Fourier embedding of each point's normalised ego coordinates
   (8 frequencies, :func:`fourier_frequencies`, then an MLP) is added to its pulled features;
 * **height compression**: the ``Z`` points' features of a pillar are concatenated (channel
@@ -43,7 +44,7 @@ from torch import Tensor, nn
 from bevkit.geometry import BEVGrid
 
 from .base import TransformConfigError, TransformInputs, TransformOutput, ViewTransform
-from .simplebev import _SparseLift, bilinear_lift_matrix
+from .simplebev import _SparseLift, lift_matrix
 
 __all__ = [
     "EVAL_MODES",
@@ -222,9 +223,8 @@ def pull_features(features: Tensor, cameras, points: Tensor) -> Tensor:
     V = points.shape[1]
     dtype = torch.promote_types(features.dtype, torch.float32)
     with torch.no_grad():  # the sampling weights depend on the cameras and points only
-        lift = bilinear_lift_matrix(
-            cameras.to(device=features.device, dtype=dtype), (h, w), points.to(dtype), 0.0, 0.5
-        )
+        rig = cameras.to(device=features.device, dtype=dtype)
+        lift = lift_matrix(rig, (h, w), points.to(dtype), 0.0, 0.5)
     flat = rearrange(features.to(dtype), "b n c h w -> (b n h w) c")
     return _SparseLift.apply(flat, lift).view(B, V, C)
 

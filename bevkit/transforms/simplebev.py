@@ -41,6 +41,7 @@ __all__ = [
     "voxel_centers",
     "bilinear_lift_matrix",
     "compiled_lift_matrix",
+    "lift_matrix",
     "lift_voxels",
 ]
 
@@ -202,6 +203,16 @@ def compiled_lift_matrix(
     return BilinearLift(matrix=matrix, camera_count=counts, matrix_t=matrix_t)
 
 
+def lift_matrix(
+    cameras: Cameras, feature_hw: tuple[int, int], points: Tensor, min_depth: float = 0.1, margin: float = 0.0
+) -> BilinearLift:
+    """:func:`bilinear_lift_matrix`'s operator, from the compiled builder on CPU where numba works
+    (:func:`compiled_lift_matrix`, transpose included), else from torch's."""
+    if points.device.type == "cpu" and lift_builder_available(points.dtype):
+        return compiled_lift_matrix(cameras, feature_hw, points, min_depth, margin)
+    return bilinear_lift_matrix(cameras, feature_hw, points, min_depth, margin)
+
+
 def _spmm(matrix: Tensor, dense: Tensor) -> Tensor:
     """``matrix @ dense`` for a CSR ``matrix``, written straight into a fresh output.
 
@@ -261,10 +272,7 @@ def lift_voxels(
     def build() -> BilinearLift:
         with torch.no_grad():  # the sampling weights depend on the cameras only
             points = voxel_centers(grid, z_levels, z_bounds, device=features.device, dtype=dtype).view(-1, 3)
-            rig = cameras.to(device=features.device, dtype=dtype)
-            if features.device.type == "cpu" and lift_builder_available(dtype):
-                return compiled_lift_matrix(rig, (h, w), points, min_depth)
-            lift = bilinear_lift_matrix(rig, (h, w), points, min_depth)
+            lift = lift_matrix(cameras.to(device=features.device, dtype=dtype), (h, w), points, min_depth)
             lift.transposed()  # built once per rig here, not in every backward
         return lift
 

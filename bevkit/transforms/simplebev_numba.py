@@ -24,13 +24,12 @@ float32 rounding; a sample exactly on the validity boundary (``depth == min_dept
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import torch
 
 from bevkit.geometry import invert_rigid
-from bevkit.render.numba_runtime import as_numpy, kernel_call, prefaulted, workers
+from bevkit.render.numba_runtime import KernelProbe, as_numpy, kernel_call, prefaulted, workers
 
 try:
     import numba
@@ -39,9 +38,6 @@ except ImportError:  # pragma: no cover - Simple-BEV then keeps the torch builde
     numba = None
 
 __all__ = ["lift_operator_numba", "lift_builder_available"]
-
-_BROKEN: str | None = None
-_READY: set[torch.dtype] = set()
 
 
 if numba is not None:
@@ -179,26 +175,18 @@ def lift_operator_numba(intrinsics, cam_to_ego, feature_hw, points, min_depth: f
     return tuple(torch.from_numpy(a) for a in arrays)
 
 
-def lift_builder_available(dtype: torch.dtype) -> bool:
-    """Whether the compiled builder runs here for ``dtype`` (numba installed and working).
+def _probe_builder(dtype: torch.dtype) -> None:
+    """A one-voxel operator from one identity camera."""
+    eye = torch.eye(4, dtype=dtype).expand(1, 1, 4, 4)
+    K = torch.eye(3, dtype=dtype).expand(1, 1, 3, 3)
+    lift_operator_numba(K, eye, (1, 1), torch.tensor([[0.5, 0.5, 1.0]], dtype=dtype), 0.1)
 
-    The first call per dtype compiles (or loads from numba's cache) and builds a one-voxel
-    operator; a failure is one warning line, and Simple-BEV keeps its torch builder.
-    """
-    global _BROKEN
-    if numba is None or _BROKEN is not None or dtype not in (torch.float32, torch.float64):
-        return False
-    if dtype in _READY:
-        return True
-    try:
-        eye = torch.eye(4, dtype=dtype).expand(1, 1, 4, 4)
-        K = torch.eye(3, dtype=dtype).expand(1, 1, 3, 3)
-        lift_operator_numba(K, eye, (1, 1), torch.tensor([[0.5, 0.5, 1.0]], dtype=dtype), 0.1)
-    except Exception as exc:  # noqa: BLE001 - a broken optional kernel means "use torch"
-        _BROKEN = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        warnings.warn(
-            f"bevkit: Simple-BEV's compiled operator builder failed ({_BROKEN}); using torch's", stacklevel=3
-        )
-        return False
-    _READY.add(dtype)
-    return True
+
+PROBE = KernelProbe("bevkit: Simple-BEV's compiled operator builder", "torch's", _probe_builder)
+
+
+def lift_builder_available(dtype: torch.dtype) -> bool:
+    """Whether the compiled builder runs here for ``dtype`` (numba installed and working;
+    :class:`~bevkit.render.numba_runtime.KernelProbe`: a failure is one warning line, and
+    Simple-BEV keeps its torch builder)."""
+    return numba is not None and dtype in (torch.float32, torch.float64) and PROBE.ready(dtype, stacklevel=3)

@@ -157,8 +157,8 @@ def test_auto_picks_numba_on_cpu_and_names_what_is_wrong():
 
 
 def test_a_broken_numba_falls_back_to_torch_with_one_warning(monkeypatch):
-    monkeypatch.setattr(numba_backend, "_NUMBA_BROKEN", None)
-    monkeypatch.setattr(numba_backend, "_NUMBA_READY", set())
+    monkeypatch.setattr(numba_backend.PROBE, "broken", None)
+    monkeypatch.setattr(numba_backend.PROBE, "ready_dtypes", set())
 
     def broken(*args, **kwargs):
         raise RuntimeError("LLVM ERROR: simulated\nsecond line")
@@ -174,7 +174,7 @@ def test_a_broken_numba_falls_back_to_torch_with_one_warning(monkeypatch):
 
 
 def test_a_missing_numba_falls_back_with_one_warning_and_by_name_is_one_line(monkeypatch):
-    monkeypatch.setattr(numba_backend, "_NUMBA_BROKEN", None)
+    monkeypatch.setattr(numba_backend.PROBE, "broken", None)
     real = numba_backend.importlib.util.find_spec
     monkeypatch.setattr(
         numba_backend.importlib.util, "find_spec", lambda n, *a: None if n == "numba" else real(n, *a)
@@ -190,8 +190,8 @@ def test_a_missing_numba_falls_back_with_one_warning_and_by_name_is_one_line(mon
 
 def test_the_first_render_under_no_grad_still_gets_numba(monkeypatch):
     """Evaluation renders under no_grad first: the one-time check must not mark numba broken."""
-    monkeypatch.setattr(numba_backend, "_NUMBA_BROKEN", None)
-    monkeypatch.setattr(numba_backend, "_NUMBA_READY", set())
+    monkeypatch.setattr(numba_backend.PROBE, "broken", None)
+    monkeypatch.setattr(numba_backend.PROBE, "ready_dtypes", set())
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("error")
         assert select_backend("auto", torch.device("cpu"), torch.float32) == "numba"

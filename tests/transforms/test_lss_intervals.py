@@ -82,8 +82,8 @@ def test_mixed_dtypes_are_one_line_errors(rig_factory):
 def test_a_broken_compiled_pooling_falls_back_to_torch_with_one_warning(rig_factory, monkeypatch):
     import warnings
 
-    monkeypatch.setattr(lss_intervals, "_BROKEN", None)
-    monkeypatch.setattr(lss_intervals, "_READY", set())
+    monkeypatch.setattr(lss_intervals.PROBE, "broken", None)
+    monkeypatch.setattr(lss_intervals.PROBE, "ready_dtypes", set())
 
     def broken(*args, **kwargs):
         raise RuntimeError("LLVM ERROR: simulated")
@@ -102,8 +102,8 @@ def test_a_broken_compiled_pooling_falls_back_to_torch_with_one_warning(rig_fact
 
 
 def test_the_first_pool_under_no_grad_still_gets_the_compiled_path(monkeypatch):
-    monkeypatch.setattr(lss_intervals, "_BROKEN", None)
-    monkeypatch.setattr(lss_intervals, "_READY", set())
+    monkeypatch.setattr(lss_intervals.PROBE, "broken", None)
+    monkeypatch.setattr(lss_intervals.PROBE, "ready_dtypes", set())
     with torch.no_grad():
         assert lss_intervals.intervals_available(torch.float32)
-    assert lss_intervals._BROKEN is None
+    assert lss_intervals.PROBE.broken is None

@@ -16,6 +16,7 @@ from overfit_world import OVERFIT_GRID, four_sample_batch, vehicle_iou
 from bevkit.data.batch import TaskTargets
 from bevkit.geometry import BEVGrid, Cameras
 from bevkit.losses.bev import masked_targets
+from bevkit.transforms import simplebev
 from bevkit.transforms.base import TransformConfigError, TransformInputs, TransformOutput
 from bevkit.transforms.bev_model import EMPTY_LOGIT, merge_passes, predict_unsampled_empty
 from bevkit.transforms.pointbev import (
@@ -62,7 +63,17 @@ def _brute_force_pull(features: np.ndarray, K: np.ndarray, T: np.ndarray, point:
     return np.mean(samples, axis=0) if samples else np.zeros(C)
 
 
-def test_pulled_features_equal_a_brute_force_projection_and_bilinear_sampling(rig_factory):
+def _use_builder(monkeypatch, builder: str) -> None:
+    """Build the sampling operator with numba's compiled builder (the CPU default) or torch's."""
+    if builder == "torch":
+        monkeypatch.setattr("bevkit.transforms.simplebev.lift_builder_available", lambda dtype: False)
+
+
+@pytest.mark.parametrize("builder", ["compiled", "torch"])
+def test_pulled_features_equal_a_brute_force_projection_and_bilinear_sampling(
+    rig_factory, monkeypatch, builder
+):
+    _use_builder(monkeypatch, builder)
     cams = rig_factory(batch=2, image_hw=(64, 128), jitter=0.3, seed=1).scaled(8)  # 8 x 16 features
     gen = torch.Generator().manual_seed(0)
     feats = torch.randn(2, 6, 5, 8, 16, generator=gen, dtype=torch.float64)
@@ -78,6 +89,30 @@ def test_pulled_features_equal_a_brute_force_projection_and_bilinear_sampling(ri
                 np.testing.assert_allclose(got[b, p, z].numpy(), expected, atol=1e-10)
                 seen += bool(np.any(expected))
     assert seen > 40  # most of the 80 points are seen by some camera
+
+
+def test_both_builders_pull_the_same_features_and_gradients(rig_factory, monkeypatch):
+    cams = rig_factory(batch=2, image_hw=(64, 128), jitter=0.3, seed=2).scaled(8)
+    feats = torch.randn(2, 6, 4, 8, 16, generator=torch.Generator().manual_seed(1))
+    n_cells = GRID.shape[0] * GRID.shape[1]
+    cells = torch.randint(0, n_cells, (2, 200), generator=torch.Generator().manual_seed(2))
+    points = pillar_points(GRID, cells, (-3.375, 5.375), 8).view(2, -1, 3)
+    weights = torch.randn(2, points.shape[1], 4, generator=torch.Generator().manual_seed(3))
+    compiled_builds = []
+    real = simplebev.compiled_lift_matrix
+    monkeypatch.setattr(simplebev, "compiled_lift_matrix", lambda *a: compiled_builds.append(1) or real(*a))
+    results = {}
+    for builder in ("compiled", "torch"):
+        with monkeypatch.context() as patch:
+            _use_builder(patch, builder)
+            leaf = feats.clone().requires_grad_()
+            pulled = pull_features(leaf, cams, points)
+            (pulled * weights).sum().backward()
+            results[builder] = (pulled.detach(), leaf.grad)
+    assert compiled_builds == [1]  # the first pass built through numba, the second did not
+    assert results["torch"][0].abs().sum() > 0
+    for got, want in zip(results["compiled"], results["torch"], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
 def test_pillars_sit_at_cell_centres_with_the_authors_heights():

@@ -67,7 +67,7 @@ def test_lss_learns_pons_classes_on_a_sample_pair(pon_pair):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     iou = _iou(logits, labels, valid)
     assert losses[-1] < 0.6 * losses[0], losses
     assert iou["drivable_area"] > max(0.6, first["drivable_area"] + 0.25), (first, iou)

@@ -55,8 +55,8 @@ def test_float32_operator_agrees_to_rounding_on_the_nuscenes_rig(rig_factory):
 
 def test_a_broken_builder_falls_back_to_torch_with_one_warning(rig_factory, monkeypatch):
     monkeypatch.setattr(simplebev, "LIFT_CACHE", RigCache(size=2))
-    monkeypatch.setattr(simplebev_numba, "_BROKEN", None)
-    monkeypatch.setattr(simplebev_numba, "_READY", set())
+    monkeypatch.setattr(simplebev_numba.PROBE, "broken", None)
+    monkeypatch.setattr(simplebev_numba.PROBE, "ready_dtypes", set())
 
     def broken(*args, **kwargs):
         raise RuntimeError("LLVM exploded")
@@ -68,7 +68,7 @@ def test_a_broken_builder_falls_back_to_torch_with_one_warning(rig_factory, monk
         fallback, _ = lift_voxels(features, cams, GRID, 4)
         lift_voxels(features, cams.to(dtype=torch.float64), BEVGrid(resolution=2.0), 4)  # no second warning
     assert len([w for w in caught if "builder failed" in str(w.message)]) == 1
-    monkeypatch.setattr(simplebev_numba, "_BROKEN", None)
+    monkeypatch.setattr(simplebev_numba.PROBE, "broken", None)
     monkeypatch.undo()
     monkeypatch.setattr(simplebev, "LIFT_CACHE", RigCache(size=2))
     compiled, _ = lift_voxels(features, cams, GRID, 4)
