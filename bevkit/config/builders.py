@@ -162,6 +162,13 @@ class ModelInit:
     record: dict[str, str] = field(default_factory=dict)
 
     @property
+    def backbone_sha256(self) -> str | None:
+        """The sha256 of the backbone's weights file, None when it starts random."""
+        from bevkit.io import file_sha256
+
+        return file_sha256(self.backbone_weights) if self.backbone_weights else None
+
+    @property
     def backbone(self) -> str:
         """The backbone's record: ``"random"``, ``"synthetic:<key>"`` or ``"file:<path>"``."""
         return self.record.get("model.backbone", "random")

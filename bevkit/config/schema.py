@@ -97,6 +97,9 @@ class BackboneConfig:
     # into every eval result): "random", "synthetic:<key>" or "file:<path>". Not an input (the trainer
     # overwrites it) and not hashed: a run's keys are those of what was asked for.
     init_resolved: str | None = None
+    # The sha256 of the weights file it loaded (None: random), written beside init_resolved and not
+    # hashed either: a stand-in rebuilt on another machine keeps its key but not always its bytes.
+    init_sha256: str | None = None
 
 
 @dataclass
@@ -150,7 +153,7 @@ def flat_model_section(model: dict) -> dict:
     Config fingerprints and run keys hash this form, so the checkpoints and results written
     before the sub-groups existed keep their identity. A setting the flat form did not have
     (``heads.hidden_channels``, ``backbone.init``) is hashed only when it is not at its default;
-    ``backbone.init_resolved`` is a record of what a run did, never hashed.
+    ``backbone.init_resolved`` and ``backbone.init_sha256`` record what a run did, never hashed.
     """
     nested = nest_model_section(model)
     flat = {old: nested.get(group, {}).get(name) for old, (group, name) in LEGACY_MODEL_KEYS.items()}

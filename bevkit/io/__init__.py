@@ -8,11 +8,12 @@ file or the complete new one, never a half-written one, whatever kills the write
 """
 
 from .atomic import atomic_write, json_safe, write_bytes_atomic, write_json_atomic, write_text_atomic
-from .checkpoint import CheckpointError, read_torch_file, save_torch_atomic
+from .checkpoint import CheckpointError, file_sha256, read_torch_file, save_torch_atomic
 from .lock import exclusive_lock
 
 __all__ = [
     "CheckpointError",
+    "file_sha256",
     "read_torch_file",
     "save_torch_atomic",
     "atomic_write",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import pickle
 from pathlib import Path
 
@@ -11,11 +12,20 @@ from bevkit.errors import UserInputError
 
 from .atomic import atomic_write
 
-__all__ = ["CheckpointError", "read_torch_file", "save_torch_atomic"]
+__all__ = ["CheckpointError", "file_sha256", "read_torch_file", "save_torch_atomic"]
 
 
 class CheckpointError(UserInputError):
     """A checkpoint that is missing, unreadable or belongs to another model."""
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
+    """The sha256 hex digest of a file's bytes (read in ``chunk``-byte blocks): which weights a run used."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def save_torch_atomic(path: str | Path, payload: dict) -> Path:

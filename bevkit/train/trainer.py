@@ -175,7 +175,7 @@ class Trainer:
         init = resolve_init(cfg, root=root, progress=cfg.train.progress and self.dist.is_main)
         # What the backbone started from goes into config.json and every checkpoint's config (so
         # into every eval result); it is not hashed, so run keys stay those of what was asked for.
-        backbone = replace(cfg.model.backbone, init_resolved=init.backbone)
+        backbone = replace(cfg.model.backbone, init_resolved=init.backbone, init_sha256=init.backbone_sha256)
         self.cfg = cfg = replace(cfg, model=replace(cfg.model, backbone=backbone))
         self.init = init.record
         self.model = build_model(cfg, init=init).to(self.device)

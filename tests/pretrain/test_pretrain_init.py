@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from pathlib import Path
@@ -24,6 +25,7 @@ from bevkit.config import builders as builders_mod
 from bevkit.data.synthetic import cache as synthetic_cache
 from bevkit.data.synthetic import read_world_config
 from bevkit.eval.results import run_key
+from bevkit.pretrain import pretrained_path
 
 SMALL = [TINY_INPUT, "model.backbone.out_channels=16"]
 
@@ -132,6 +134,11 @@ def test_the_trainer_and_eval_record_the_resolved_init(tiny_world, tiny_recipes,
     ckpt = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert ckpt["init"] == {"model.backbone": label}
     assert ckpt["config"]["model"]["backbone"]["init_resolved"] == label
+    # The bytes too: a stand-in rebuilt on another CPU keeps its key, not always its weights.
+    stand_in = pretrained_path("backbone", label.removeprefix("synthetic:"))
+    sha = hashlib.sha256(stand_in.read_bytes()).hexdigest()
+    assert config["model"]["backbone"]["init_sha256"] == sha
+    assert ckpt["config"]["model"]["backbone"]["init_sha256"] == sha
     ev = evaluate_checkpoint(
         out / "checkpoints" / "last.pt",
         ["data.max_val_samples=1"],
@@ -143,6 +150,7 @@ def test_the_trainer_and_eval_record_the_resolved_init(tiny_world, tiny_recipes,
         progress=False,
     )
     assert ev.result["config"]["settings"]["model"]["backbone"]["init_resolved"] == label
+    assert ev.result["config"]["settings"]["model"]["backbone"]["init_sha256"] == sha
 
 
 # ----------------------------------------------------------------------------- Splat2BEV

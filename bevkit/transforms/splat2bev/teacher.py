@@ -25,26 +25,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from bevkit.io import atomic_write
+from bevkit.io import atomic_write, file_sha256
 from bevkit.models.imagenet import imagenet_stats
 
 from .monocular import build_vit, load_vit_checkpoint, standin_meta
 
-__all__ = ["DINOTeacher", "default_cache_dir", "file_sha256", "resolve_teacher"]
+__all__ = ["DINOTeacher", "default_cache_dir", "resolve_teacher"]
 
 
 def default_cache_dir() -> Path:
     """``$BEVKIT_CACHE_DIR/dino_teacher``, else ``~/.cache/bevkit/dino_teacher``."""
     root = os.environ.get("BEVKIT_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "bevkit")
     return Path(root) / "dino_teacher"
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 class DINOTeacher:
