@@ -59,7 +59,7 @@ def numba_usable(dtype: torch.dtype) -> bool:
             "numba is not installed",
             "bevkit.render: numba is not installed, so CPU renders use the slower torch backend; "
             "pip install numba to get the compiled one",
-            stacklevel=3,
+            stacklevel=4,  # the caller of rasterize_gaussians_batched, as the failure line below
         )
     return numba_available() and PROBE.ready(dtype, stacklevel=4)
 
