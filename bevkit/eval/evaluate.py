@@ -331,6 +331,9 @@ def _checkpoint_record(run: _Run) -> dict:
         "training_protocol": training,
         "training_protocol_key": Protocol.from_dict(training).key() if training else None,
         "bevkit_version": ckpt.get("bevkit_version"),
+        # The transform's run notes when it was trained (None in checkpoints before 2026-12-24);
+        # "transform_notes" are those of the model as evaluated, which may render on another device.
+        "training_notes": ckpt.get("notes"),
     }
 
 

@@ -4,7 +4,14 @@ Imports only :mod:`bevkit.geometry`. The rules are gsplat 1.5.3's; the pure-PyTo
 runs on CPU and CUDA, and gsplat is used on CUDA when installed. See ``docs/rasteriser.md``.
 """
 
-from .api import BACKENDS, RenderOutput, rasterize_gaussians, rasterize_gaussians_batched, select_backend
+from .api import (
+    BACKENDS,
+    RenderOutput,
+    backend_note,
+    rasterize_gaussians,
+    rasterize_gaussians_batched,
+    select_backend,
+)
 from .cameras import OrthoCamera, PinholeCamera
 from .projection import Projection, project_gaussians, quat_scale_to_covariance, quaternion_to_rotation
 from .rasterize_torch import rasterize_sorted
@@ -15,6 +22,7 @@ __all__ = [
     "PinholeCamera",
     "Projection",
     "RenderOutput",
+    "backend_note",
     "project_gaussians",
     "quat_scale_to_covariance",
     "quaternion_to_rotation",

@@ -21,7 +21,14 @@ from .numba_backend import numba_blend, numba_project, numba_usable, require_num
 from .projection import EPS2D, project_gaussians, quat_scale_to_covariance
 from .rasterize_torch import DEFAULT_PAIR_BUDGET, rasterize_sorted
 
-__all__ = ["RenderOutput", "rasterize_gaussians", "rasterize_gaussians_batched", "select_backend", "BACKENDS"]
+__all__ = [
+    "RenderOutput",
+    "rasterize_gaussians",
+    "rasterize_gaussians_batched",
+    "select_backend",
+    "backend_note",
+    "BACKENDS",
+]
 
 BACKENDS = ("auto", "torch", "numba", "gsplat")
 # A 2D standard deviation this many times the image size covers the whole image almost
@@ -76,6 +83,17 @@ def select_backend(backend: str, device: torch.device, dtype: torch.dtype) -> st
             "(gsplat==1.5.3), or use backend='torch'"
         )
     return "gsplat"
+
+
+def backend_note(backend: str, device: torch.device, dtype: torch.dtype = torch.float32) -> str:
+    """The run note of a rasteriser setting: what ``backend`` resolves to on ``device`` and ``dtype``.
+
+    The backends compute the same values to float rounding, so run keys do not hash the choice;
+    results record it here, so a reader can still tell which one a run used.
+    """
+    chosen = select_backend(backend, torch.device(device), dtype)
+    dtype_name = str(dtype).removeprefix("torch.")
+    return f"{chosen} ({backend!r} on {torch.device(device).type} {dtype_name})"
 
 
 def _check_finite(name: str, t: torch.Tensor | None) -> None:

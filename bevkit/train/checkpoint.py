@@ -5,7 +5,8 @@ A checkpoint is a plain dict of tensors and JSON-like values (no pickled classes
 
 ``{"format": 1, "bevkit_version", "transform", "config" (dict), "fingerprint", "protocol" (dict),
 "stage", "stage_index", "epoch" (completed epochs in the stage), "step" (global optimiser steps),
-"model", "optimizer", "scheduler", "scaler", "rng", "metrics", "finished_stage" (bool)}``
+"init" (what the pre-trained parts started from), "notes" (the transform's run notes), "model",
+"optimizer", "scheduler", "scaler", "rng", "metrics", "finished_stage" (bool)}``
 """
 
 from __future__ import annotations

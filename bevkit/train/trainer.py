@@ -577,6 +577,8 @@ class Trainer:
                     "finished_stage": finished,
                     # What the pre-trained parts started from: {"model.backbone": "synthetic:<key>", ...}
                     "init": dict(self.init),
+                    # The transform's run notes (the rasteriser, ...): eval results record the training's.
+                    "notes": dict(self.notes),
                     "model": _with_buffers(self.model.state_dict(), buffers),
                     "optimizer": optimizer.state_dict(),
                     "scheduler": scheduler.state_dict(),

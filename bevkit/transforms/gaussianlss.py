@@ -44,7 +44,7 @@ from torch import Tensor, nn
 from torchvision.models.resnet import Bottleneck
 
 from bevkit.geometry import BEVGrid, Cameras, frustum_points
-from bevkit.render import OrthoCamera, rasterize_gaussians
+from bevkit.render import OrthoCamera, backend_note, rasterize_gaussians
 
 from .base import TransformConfigError, TransformInputs, TransformOutput, ViewTransform
 
@@ -258,7 +258,8 @@ class GaussianLSSTransform(ViewTransform):
                 f"one per feature pixel, {cfg.depth_num} depth bins over "
                 f"{cfg.depth_start:g}-{cfg.depth_max:g} m, covariance Var[d] v v^T x "
                 f"{cfg.error_tolerance:g}^2/9, opacity filter > {cfg.opacity_filter:g}"
-            )
+            ),
+            "rasteriser": backend_note("auto", next(self.parameters()).device),
         }
 
     def forward(self, inputs: TransformInputs) -> TransformOutput:

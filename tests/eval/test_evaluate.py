@@ -228,6 +228,33 @@ def test_bad_overrides_are_one_line_errors(trained, tmp_path, overrides, message
     assert not any(tmp_path.glob("*.json"))
 
 
+def test_the_result_keeps_the_training_notes_apart_from_the_evaluated_models(trained, tmp_path):
+    """What the run noted when it trained (say, gsplat on a GPU) is recorded beside the notes of
+    the model as evaluated here; a checkpoint from before the field existed records None."""
+    _, ckpt = trained
+    saved = torch.load(ckpt, weights_only=True)
+    assert saved["notes"] == {}  # LSS notes nothing
+    trained_on_gpu = {"rasteriser": "gsplat ('auto' on cuda float32)"}
+    older = {k: v for k, v in saved.items() if k != "notes"}
+    for name, payload, expected in [
+        ("gpu", {**saved, "notes": trained_on_gpu}, trained_on_gpu),
+        ("old", older, None),
+    ]:
+        path = tmp_path / f"{name}.pt"
+        torch.save(payload, path)
+        r = evaluate_checkpoint(
+            path,
+            results_dir=tmp_path / name,
+            warmup=0,
+            runs=1,
+            measure_memory=False,
+            preview_samples=0,
+            progress=False,
+        ).result
+        assert r["checkpoint"]["training_notes"] == expected
+        assert r["transform_notes"] == {}
+
+
 def test_bad_checkpoints(tmp_path):
     with pytest.raises(EvalError, match="does not exist; give checkpoint="):
         evaluate_checkpoint(tmp_path / "missing.pt", results_dir=tmp_path)

@@ -318,6 +318,20 @@ def test_transform_notes_are_listed_under_the_table_once_per_row():
         assert not any(n.startswith("lss:") for n in notes)
 
 
+def test_a_training_note_that_the_evaluation_does_not_repeat_is_listed_too():
+    gpu, cpu = "gsplat ('auto' on cuda float32)", "numba ('auto' on cpu float32)"
+    same = make_result("gaussianlss")
+    same["transform_notes"] = {"rasteriser": cpu}
+    same["checkpoint"] = {"training_notes": {"rasteriser": cpu}}
+    moved = make_result("splat2bev")
+    moved["transform_notes"] = {"rasteriser": cpu}
+    moved["checkpoint"] = {"training_notes": {"rasteriser": gpu}}
+    notes = build_paper_tables([same, moved], tasks=["vehicle"])[0].notes
+    assert f"gaussianlss: rasteriser: {cpu}" in notes and f"splat2bev: rasteriser: {cpu}" in notes
+    assert f"splat2bev: rasteriser in training: {gpu}" in notes
+    assert not any(n.startswith("gaussianlss: rasteriser in training") for n in notes)
+
+
 def test_two_results_for_one_cell_are_an_error():
     with pytest.raises(ValueError, match="2 results for vehicle at 224x480"):
         build_paper_tables(

@@ -160,5 +160,9 @@ def test_standin_values_left_unresolved_when_built_directly(monkeypatch):
     )
     assert vt.teacher is None and vt.distillation.startswith("OFF")
     assert vt.run_notes()["monocular_weights"] == "none: random initialisation"
+    # The rasteriser its render_backend resolves to here: the compiled one on CPU, torch when asked.
+    assert vt.run_notes()["rasteriser"] == "numba ('auto' on cpu float32)"
+    forced = Splat2BEVTransform(dict(SMALL_CONFIG, render_backend="torch"), in_channels=4, grid=BEVGrid())
+    assert forced.run_notes()["rasteriser"] == "torch ('torch' on cpu float32)"
     with pytest.raises(ValueError, match="resolved by bevkit.config.build_model"):
         Splat2BEVTransform(dict(SMALL_CONFIG, teacher_weights="synthetic"), in_channels=4, grid=BEVGrid())

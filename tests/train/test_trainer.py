@@ -123,6 +123,9 @@ def test_transform_hooks_notes_reports_and_reference_depth(tiny_world, tmp_path,
     assert result.reports == {"train": {"report/value": 1.5}}
     assert result.notes == {"teacher": "OFF: no weights"}
     assert json.loads((tmp_path / "run" / "notes.json").read_text()) == {"teacher": "OFF: no weights"}
+    # and in every checkpoint, so an eval result records the notes of the training run
+    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)
+    assert ckpt["notes"] == {"teacher": "OFF: no weights"}
     assert not any("teacher" in m for m in logged)  # in notes.json; a transform warns itself, once
     with open(tmp_path / "run" / "metrics.csv") as f:
         rows = [r for r in csv.DictReader(f) if r["name"] == "report/value"]

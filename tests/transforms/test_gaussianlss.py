@@ -203,6 +203,8 @@ def test_forward_shapes_and_a_wide_early_splat(rig_factory):
     assert out.aux["gaussians_kept"].tolist() == [6 * 8 * 16] * 2  # sigmoid(~0) = 0.5 > 0.01
     assert out.aux["depth_std"].mean() > 5.0  # metres: the spread of a near-uniform distribution
     assert t.out_channels == 8 and "gaussians" in t.run_notes()
+    # The rasteriser "auto" picked on this device: numba on CPU (test_render_numba.py installs it).
+    assert t.run_notes()["rasteriser"] == "numba ('auto' on cpu float32)"
 
 
 @pytest.mark.parametrize(

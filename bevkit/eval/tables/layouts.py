@@ -139,12 +139,21 @@ def _setup_notes(sources: list[RowSource]) -> list[str]:
     # What each transform says a reader must know about its run (e.g. Splat2BEV's distillation),
     # then about itself on this data (e.g. LSS's reach).
     for src in sources:
-        items = [(k, v) for r in src.results for k, v in (r.get("transform_notes") or {}).items()]
+        items = [item for r in src.results for item in _result_notes(r)]
         for key, value in [*items, *src.table_notes.items()]:
             line = f"{src.label}: {key}: {value}"
             if line not in out:
                 out.append(line)
     return out
+
+
+def _result_notes(result: dict) -> list[tuple[str, object]]:
+    """A result's ``transform_notes``, plus each note of its training run that says otherwise
+    (say, trained with gsplat on a GPU and evaluated with numba on a CPU) as ``"<key> in training"``."""
+    evaluated = result.get("transform_notes") or {}
+    trained = _get(result, ("checkpoint", "training_notes")) or {}
+    changed = [(f"{k} in training", v) for k, v in trained.items() if evaluated.get(k) != v]
+    return [*evaluated.items(), *changed]
 
 
 def _time_budget_notes(sources: list[RowSource]) -> list[str]:

@@ -33,6 +33,7 @@ from torch import Tensor, nn
 
 from bevkit.geometry import BEVGrid
 from bevkit.losses.reconstruction import ReconstructionLossWeights, reconstruction_losses
+from bevkit.render import backend_note
 
 from ..base import Stage, TransformInputs, TransformOutput, ViewTransform
 from .bev_splat import bev_channel_names, ortho_bev_splat
@@ -179,7 +180,7 @@ class Splat2BEVTransform(ViewTransform):
         return 2e-6 if c.monocular_weights else None
 
     def run_notes(self) -> dict[str, str]:
-        """What a results file must record about this run: distillation, teacher and weights."""
+        """What a results file must record about this run: distillation, teacher, weights and rasteriser."""
         c: Splat2BEVConfig = self.config
         monocular = self.generator.monocular
         if monocular.weights_meta is not None:
@@ -194,6 +195,7 @@ class Splat2BEVTransform(ViewTransform):
             "monocular_weights": mono,
             "bev_camera_height_m": f"{c.bev_camera_height:g}",
             "gaussian_scales": footprint_note(c.scale_footprint, c.scale_max_stretch),
+            "rasteriser": backend_note(c.render_backend, next(self.parameters()).device),
         }
         if self.teacher is not None:
             notes["teacher_sha256"] = self.teacher.weights_sha256
