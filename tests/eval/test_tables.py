@@ -332,6 +332,37 @@ def test_a_training_note_that_the_evaluation_does_not_repeat_is_listed_too():
     assert not any(n.startswith("gaussianlss: rasteriser in training") for n in notes)
 
 
+def _started_from(result, init_resolved, init_sha256=None):
+    result["config"]["settings"]["model"] = {"backbone": {"name": "tiny", "init_resolved": init_resolved}}
+    if init_sha256 is not None:
+        result["config"]["settings"]["model"]["backbone"]["init_sha256"] = init_sha256
+    return result
+
+
+def test_the_backbone_initialisation_is_named_under_the_table():
+    def notes(*results):
+        return [
+            n for n in build_paper_tables(list(results), tasks=["vehicle"])[0].notes if "initialisation" in n
+        ]
+
+    assert notes(make_result("lss"), make_result("simplebev")) == []  # results from before the record
+    same = [
+        _started_from(make_result(t), "synthetic:123917ec367cbc05", "ab" * 32) for t in ("lss", "simplebev")
+    ]
+    assert notes(*same) == [
+        f"backbone initialisation, every row: synthetic:123917ec367cbc05 (sha256 {'ab' * 32})"
+    ]
+    # Same key, other bytes (a stand-in rebuilt on another CPU), and a result without the sha256.
+    rebuilt = _started_from(make_result("simplebev"), "synthetic:123917ec367cbc05", "cd" * 32)
+    older = _started_from(make_result("cvt"), "synthetic:123917ec367cbc05")
+    assert notes(same[0], rebuilt, older, _started_from(make_result("pointbev"), "random")) == [
+        f"lss: backbone initialisation: synthetic:123917ec367cbc05 (sha256 {'ab' * 32})",
+        f"simplebev: backbone initialisation: synthetic:123917ec367cbc05 (sha256 {'cd' * 32})",
+        "cvt: backbone initialisation: synthetic:123917ec367cbc05 (sha256 not recorded)",
+        "pointbev: backbone initialisation: random",
+    ]
+
+
 def test_two_results_for_one_cell_are_an_error():
     with pytest.raises(ValueError, match="2 results for vehicle at 224x480"):
         build_paper_tables(

@@ -147,6 +147,34 @@ def _setup_notes(sources: list[RowSource]) -> list[str]:
     return out
 
 
+def _init_notes(sources: list[RowSource]) -> list[str]:
+    """What each row's backbone started from (``init_resolved``) and the bytes it loaded
+    (``init_sha256``): a stand-in rebuilt on another CPU keeps its key but not always its weights.
+    One line when every row agrees; nothing for results that predate the record."""
+    by_row: dict[str, list[str]] = {}
+    for src in sources:
+        for r in src.results:
+            texts = by_row.setdefault(src.label, [])
+            text = _init_text(nest_model_section(_get(r, ("config", "settings", "model")) or {}))
+            if text is not None and text not in texts:
+                texts.append(text)
+    by_row = {row: texts for row, texts in by_row.items() if texts}
+    if not by_row:
+        return []
+    if len({tuple(texts) for texts in by_row.values()}) == 1:
+        return [f"backbone initialisation, every row: {', '.join(next(iter(by_row.values())))}"]
+    return [f"{row}: backbone initialisation: {', '.join(texts)}" for row, texts in by_row.items()]
+
+
+def _init_text(model: dict) -> str | None:
+    """``"synthetic:<key> (sha256 <hex>)"``, ``"random"``, or None when the result has no record."""
+    backbone = model.get("backbone") or {}
+    label, sha = backbone.get("init_resolved"), backbone.get("init_sha256")
+    if label is None or label == "random":
+        return label
+    return f"{label} (sha256 {sha or 'not recorded'})"
+
+
 def _result_notes(result: dict) -> list[tuple[str, object]]:
     """A result's ``transform_notes``, plus each note of its training run that says otherwise
     (say, trained with gsplat on a GPU and evaluated with numba on a CPU) as ``"<key> in training"``."""
@@ -232,7 +260,7 @@ def _finish(
         ]
         table.reported_label = _REPORTED_LABEL
     table.common_n, seeds = _seeds_note(table.rows)
-    setup = [*_setup_notes(sources), *_time_budget_notes(sources)]
+    setup = [*_setup_notes(sources), *_init_notes(sources), *_time_budget_notes(sources)]
     table.notes = [BEST_RULE, *seeds, *notes.lines(hint), *setup]
     if table.reported_rows:
         table.notes += _reported_notes(results)
