@@ -109,6 +109,42 @@ def test_pixel_footprint_heads_are_mvsplats():
     torch.testing.assert_close(g.covariances[0], want.reshape(-1, 3, 3))
 
 
+@pytest.mark.parametrize("footprint", ["ground", "pixel"])
+def test_the_generator_scales_its_gaussians_by_the_configured_rule(footprint):
+    """``transform.scale_footprint`` reaches the generator's heads: the Gaussians a Splat2BEV
+    transform generates have the covariances of that rule at their own depth (until 2026-12-24 the
+    heads always took the pixel footprint, whatever the config and its run note said)."""
+    from s2b_helpers import SMALL_CONFIG, small_batch
+
+    from bevkit.transforms.base import TransformInputs
+    from bevkit.transforms.splat2bev import Splat2BEVTransform
+    from bevkit.transforms.splat2bev.gaussians import gaussian_covariances
+
+    torch.manual_seed(4)
+    config = dict(SMALL_CONFIG, use_backbone_features=False, scale_footprint=footprint, scale_max_stretch=8.0)
+    vt = Splat2BEVTransform(config, in_channels=1, grid=BEVGrid()).eval()
+    batch = small_batch(image_hw=(64, 96), cameras=(0, 5))
+    seen = {}
+    vt.generator.heads.register_forward_hook(lambda m, args, out: seen.update(hidden=args[0], cams=args[2]))
+    inputs = TransformInputs(
+        features=torch.zeros(1, 2, 1, 8, 12),
+        cameras=batch.cameras.scaled(8),
+        image_cameras=batch.cameras,
+        grid=BEVGrid(),
+        images=batch.images,
+    )
+    with torch.no_grad():
+        g, _ = vt.generate(inputs)
+        heads, hidden, (h, w) = vt.generator.heads, seen["hidden"], g.grid_hw
+        frames, size = footprint_frames(g.depth.view(1, 2, h, w), seen["cams"], footprint, max_stretch=8.0)
+        span = 0.5 + 14.5 * torch.sigmoid(heads.scale(hidden)).permute(0, 2, 3, 1)  # [2, h, w, 3]
+        rot = quaternion_to_rotation(heads.rotation(hidden).permute(0, 2, 3, 1))
+        want = gaussian_covariances(frames[0], rot, 0.1 * span * size[0])
+    torch.testing.assert_close(g.covariances[0], want.reshape(-1, 3, 3), rtol=1e-4, atol=1e-7)
+    stretch = size[..., 2] / size[..., 0]
+    assert (stretch.max() > 2.0) if footprint == "ground" else bool((stretch == 1.0).all())
+
+
 def test_oracle_means_lie_on_the_image_pixel_under_each_grid_centre():
     cams = ring_cameras(batch=1, image_hw=(64, 96), cameras=(0, 4), dtype=torch.float64)
     depth, valid = ground_depth(cams.to(dtype=torch.float32))

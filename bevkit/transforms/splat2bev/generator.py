@@ -82,6 +82,8 @@ class GaussianGenerator(nn.Module):
             c.feature_dim,
             scale_min=c.scale_min,
             scale_max=c.scale_max,
+            footprint=c.scale_footprint,
+            max_stretch=c.scale_max_stretch,
             candidates=candidates,
             initial_depth=c.initial_depth,
         )
