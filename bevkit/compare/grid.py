@@ -255,6 +255,9 @@ def _run_overrides(
         *budget,
         task,
         f"data.protocol.input_size=[{h},{w}]",
+        # Validation at stage ends only: compare evaluates every run afterwards, and validating each
+        # epoch costs minutes of a CPU run without changing its weights (the run key hashes it as 1).
+        "train.val_every=0",
         *_explicit_init(user),
         *user,
         *extra,

@@ -183,7 +183,7 @@ class TrainConfig:
     out_dir: str | None = None  # None: runs/<transform>-<task>
     resume: str = "auto"  # "auto" (latest checkpoint in out_dir), "never", or a checkpoint path
     stages: list[str] | None = None  # a subset of the transform's stages, e.g. [head,joint]
-    val_every: int = 1  # epochs
+    val_every: int = 1  # epochs; 0 = at the end of each stage only (what bevkit compare uses)
     log_every: int = 10  # steps between metrics.csv / TensorBoard rows of the training loss
     # A mid-epoch checkpoint every N steps ("500") or minutes of wall time ("10min"); "off" for none.
     # Epoch ends and Ctrl-C always save. Resume restarts from the exact step.
@@ -381,9 +381,11 @@ def _validate(cfg: RunConfig) -> None:
         cfg.train.stages = list(cfg.train.stages)
     cfg.data.protocol.validate()
     parse_every(cfg.train.checkpoint_every)
-    for key in ("epochs", "log_every", "val_every", "accumulate"):
+    for key in ("epochs", "log_every", "accumulate"):
         if getattr(cfg.train, key) < 1:
             raise ConfigError(f"train.{key}={getattr(cfg.train, key)} must be at least 1")
+    if cfg.train.val_every < 0:
+        raise ConfigError(f"train.val_every={cfg.train.val_every}: give epochs, or 0 for stage ends only")
     if cfg.train.pictures_every < 0:
         raise ConfigError(f"train.pictures_every={cfg.train.pictures_every}: give a step count, or 0 for off")
     if cfg.loss.multiclass not in ("pon_bce", "focal"):

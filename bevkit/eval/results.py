@@ -100,6 +100,10 @@ THRESHOLD_RULE_TEXT = {
     "best-val": "best-val (best of 0.4/0.45/0.5 per task, chosen on the split it is reported on)",
 }
 
+# Fields that never change the weights, hashed at the value every earlier run had: validating only
+# at stage ends (val_every 0, what compare uses) trains the same model as validating every epoch.
+_SAME_WEIGHTS = {("train", "val_every"): (0, 1)}
+
 # Fields added to the config after results existed, with the value every earlier run had: left
 # out of the run key while they hold it (a default-budget run keeps the key it had before).
 _ADDED_FIELDS = {("train", "budget"): "steps", ("loss", "multiclass"): "pon_bce"}
@@ -155,6 +159,9 @@ def run_key(config: dict, tag: str = "final") -> str:
     d = json.loads(json.dumps(config, default=str))
     for section, name in _NOT_IN_RUN_KEY:
         d.get(section, {}).pop(name, None)
+    for (section, name), (value, hashed_as) in _SAME_WEIGHTS.items():
+        if d.get(section, {}).get(name) == value:
+            d[section][name] = hashed_as
     for (section, name), default in _ADDED_FIELDS.items():
         if d.get(section, {}).get(name, default) == default:
             d.get(section, {}).pop(name, None)

@@ -350,7 +350,8 @@ class Trainer:
         # A stage that does not train on L_BEV (Splat2BEV's pretrain) leaves the heads as they
         # were, so its IoU would say nothing; its after_stage report is what counts.
         trains_heads = "bev" in stage.objective.split("+")
-        if trains_heads and ((epoch + 1) % self.cfg.train.val_every == 0 or finished):
+        every = self.cfg.train.val_every
+        if trains_heads and (finished or (every and (epoch + 1) % every == 0)):
             state["metrics"] = self.validate(stage.name, epoch, step)
         if finished:
             result.reports[stage.name] = self.after_stage(stage.name, epoch, step)

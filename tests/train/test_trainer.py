@@ -5,7 +5,7 @@ import csv
 import pytest
 import torch
 
-from bevkit.config import build_config
+from bevkit.config import ConfigError, build_config
 from bevkit.train import trainer as trainer_mod
 from bevkit.train.checkpoint import CheckpointError, load_checkpoint
 from bevkit.train.trainer import Trainer, TrainingDiverged
@@ -95,6 +95,31 @@ def test_checkpoint_of_another_config_is_a_clear_error(tiny_world, tmp_path):
         load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", expect_transform="simplebev")
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_validating_only_at_stage_ends_trains_the_same_weights_and_keeps_the_run_key(tiny_world, tmp_path):
+    """``train.val_every=0`` (what compare uses) validates once, at the end, and ends at the very
+    weights that validating every epoch gives; its result shares the run key of ``val_every=1``."""
+    from bevkit.config import config_to_dict
+    from bevkit.eval.results import run_key
+
+    weights, validated = {}, {}
+    for every in (1, 0, 2):
+        out = tmp_path / f"every{every}"
+        cfg = make_cfg(tiny_world, out, "train.epochs=3", f"train.val_every={every}")
+        Trainer(cfg, log=lambda m: None).fit()
+        weights[every] = torch.load(out / "checkpoints" / "last.pt", weights_only=True)["model"]
+        with open(out / "metrics.csv") as f:
+            validated[every] = sorted({int(r["epoch"]) for r in csv.DictReader(f) if r["split"] == "val"})
+    assert validated == {1: [0, 1, 2], 0: [2], 2: [1, 2]}  # epochs 1-3, as logged from 0
+    for name, value in weights[1].items():
+        assert torch.equal(weights[0][name], value), name
+    keys = {
+        e: run_key(config_to_dict(make_cfg(tiny_world, tmp_path, f"train.val_every={e}"))) for e in (0, 1, 2)
+    }
+    assert keys[0] == keys[1] != keys[2]
+    with pytest.raises(ConfigError, match="train.val_every=-1: give epochs, or 0 for stage ends only"):
+        make_cfg(tiny_world, tmp_path, "train.val_every=-1")
 
 
 def test_transform_hooks_notes_reports_and_reference_depth(tiny_world, tmp_path, monkeypatch):
