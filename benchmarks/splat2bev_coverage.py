@@ -5,7 +5,8 @@ identity rotation, every scale at the middle of ``[scale_min, scale_max]``; see
 ``splat2bev.report.oracle_batch_gaussians``) are splatted top-down for each candidate rule, and the
 share of ground-truth vehicle cells with accumulated alpha > 0.5 is printed. With ``--checkpoint``
 the learned generator's coverage is printed too (the same figure ``after_stage`` reports after
-``pretrain`` as ``recon/vehicle_coverage``).
+``pretrain`` as ``recon/vehicle_coverage``), and again with its means, its covariances or its
+opacities alone in place of the oracle's: which of them bounds the coverage.
 
 Run (the synthetic demo world, generated on first use; the validation split):
 
@@ -55,7 +56,10 @@ def isotropic_coverage(batches, config, grid, sigma: float) -> float:
 
 
 @torch.no_grad()
-def learned_coverage(checkpoint: str, batches) -> float:
+def learned_coverage(checkpoint: str, batches) -> dict[str, float]:
+    """The learned generator's coverage, and with one part of its Gaussians swapped for the
+    oracle's (same grid, same order; opacity 1 wherever the reference has depth): which of the
+    means (its depth), the covariances (scale rule, scales, rotations) or the opacities bounds it."""
     from bevkit.config import build_model_from_dict
     from bevkit.eval.checkpoint import read_checkpoint
 
@@ -63,12 +67,27 @@ def learned_coverage(checkpoint: str, batches) -> float:
     model = build_model_from_dict(state["config"]).eval()
     model.load_state_dict(state["model"])
     vt = model.view_transform
-    covered = total = 0.0
+    counts: dict[str, list[float]] = {}
     for batch in batches:
-        gaussians, _ = vt.generate(model.transform_inputs(batch))
-        c, t = coverage_counts(gaussians, batch, vt.grid, vt.config.bev_camera_height)
-        covered, total = covered + c, total + t
-    return covered / total
+        learned, _ = vt.generate(model.transform_inputs(batch))
+        oracle = oracle_batch_gaussians(batch, vt.config)
+        variants = {
+            "learned": learned,
+            "learned means, oracle covariances and opacities": dataclasses.replace(
+                oracle, means=learned.means
+            ),
+            "learned covariances, oracle means and opacities": dataclasses.replace(
+                oracle, covariances=learned.covariances
+            ),
+            "learned opacities, oracle means and covariances": dataclasses.replace(
+                oracle, opacities=learned.opacities * (oracle.opacities > 0)
+            ),
+        }
+        for name, g in variants.items():
+            c, t = coverage_counts(g, batch, vt.grid, vt.config.bev_camera_height)
+            total = counts.setdefault(name, [0.0, 0.0])
+            total[0], total[1] = total[0] + c, total[1] + t
+    return {name: c / t for name, (c, t) in counts.items()}
 
 
 def main() -> None:
@@ -106,7 +125,8 @@ def main() -> None:
     if args.checkpoint:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            print(f"learned ({args.checkpoint}): {learned_coverage(args.checkpoint, batches):6.3f}")
+            for name, value in learned_coverage(args.checkpoint, batches).items():
+                print(f"{name:50s} {value:6.3f}   ({args.checkpoint})")
 
 
 if __name__ == "__main__":
