@@ -120,3 +120,19 @@ def write_meta_checkpoint(path, preset: str = "tiny", seed: int = 0):
     state["mask_token"] = torch.zeros(1, model.embed_dim)
     torch.save(state, path)
     return model.eval()
+
+
+def image_only_inputs(batch):
+    """``TransformInputs`` of ``batch`` for a generator that reads only the images: one zero
+    backbone channel at stride 8, the rig at the input size, the default grid."""
+    from bevkit.geometry import BEVGrid
+    from bevkit.transforms.base import TransformInputs
+
+    B, N, _, H, W = batch.images.shape
+    return TransformInputs(
+        features=torch.zeros(B, N, 1, H // 8, W // 8),
+        cameras=batch.cameras.scaled(8),
+        image_cameras=batch.cameras,
+        grid=BEVGrid(),
+        images=batch.images,
+    )

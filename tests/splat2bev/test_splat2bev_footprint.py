@@ -114,9 +114,8 @@ def test_the_generator_scales_its_gaussians_by_the_configured_rule(footprint):
     """``transform.scale_footprint`` reaches the generator's heads: the Gaussians a Splat2BEV
     transform generates have the covariances of that rule at their own depth (until 2026-12-24 the
     heads always took the pixel footprint, whatever the config and its run note said)."""
-    from s2b_helpers import SMALL_CONFIG, small_batch
+    from s2b_helpers import SMALL_CONFIG, image_only_inputs, small_batch
 
-    from bevkit.transforms.base import TransformInputs
     from bevkit.transforms.splat2bev import Splat2BEVTransform
     from bevkit.transforms.splat2bev.gaussians import gaussian_covariances
 
@@ -126,15 +125,8 @@ def test_the_generator_scales_its_gaussians_by_the_configured_rule(footprint):
     batch = small_batch(image_hw=(64, 96), cameras=(0, 5))
     seen = {}
     vt.generator.heads.register_forward_hook(lambda m, args, out: seen.update(hidden=args[0], cams=args[2]))
-    inputs = TransformInputs(
-        features=torch.zeros(1, 2, 1, 8, 12),
-        cameras=batch.cameras.scaled(8),
-        image_cameras=batch.cameras,
-        grid=BEVGrid(),
-        images=batch.images,
-    )
     with torch.no_grad():
-        g, _ = vt.generate(inputs)
+        g, _ = vt.generate(image_only_inputs(batch))
         heads, hidden, (h, w) = vt.generator.heads, seen["hidden"], g.grid_hw
         frames, size = footprint_frames(g.depth.view(1, 2, h, w), seen["cams"], footprint, max_stretch=8.0)
         span = 0.5 + 14.5 * torch.sigmoid(heads.scale(hidden)).permute(0, 2, 3, 1)  # [2, h, w, 3]

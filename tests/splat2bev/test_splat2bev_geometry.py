@@ -262,10 +262,9 @@ def test_plane_sweep_depth_chunks_and_checkpointing_change_nothing(monkeypatch):
 def test_generator_on_resized_images_keeps_means_on_the_original_cameras(gaussian_stride):
     import warnings
 
-    from s2b_helpers import SMALL_CONFIG, small_batch
+    from s2b_helpers import SMALL_CONFIG, image_only_inputs, small_batch
 
     from bevkit.geometry import BEVGrid
-    from bevkit.transforms.base import TransformInputs
     from bevkit.transforms.splat2bev import Splat2BEVTransform
 
     torch.manual_seed(6)
@@ -277,15 +276,8 @@ def test_generator_on_resized_images_keeps_means_on_the_original_cameras(gaussia
             grid=BEVGrid(),
         )
     batch = small_batch(image_hw=(64, 128), cameras=(0, 1, 5))
-    inputs = TransformInputs(
-        features=torch.zeros(1, 3, 1, 8, 16),
-        cameras=batch.cameras.scaled(8),
-        image_cameras=batch.cameras,
-        grid=BEVGrid(),
-        images=batch.images,
-    )
     with torch.no_grad():
-        g, _ = vt.generate(inputs)
+        g, _ = vt.generate(image_only_inputs(batch))
     # 64 x 128 resized to 32 x 64, Gaussians on its 1/4 grid: 8 x 16 per camera, i.e. stride 8 of the
     # input; at gaussian_stride 2 on its 1/2 grid: 16 x 32, stride 4 of the input.
     h, w = 32 // gaussian_stride, 64 // gaussian_stride
