@@ -187,6 +187,22 @@ def _load(path: Path) -> dict:
         raise CompareError(f"{e}; delete it or pass --retrain") from None
 
 
+def _stale_reason(transform: str, path: Path, config: dict, spec: RunSpec, grid: _Grid) -> str | None:
+    """Why the run's stored result (under the grid's rule, or the fixed rule it would be derived
+    from) must not be reused: it predates a fix the transform declares
+    (``ViewTransform.results_stale_before``). None when there is none, or nothing stale."""
+    from bevkit.transforms.registry import get_transform_class
+
+    stale = get_transform_class(transform).results_stale_before
+    if stale is None or grid.retrain:
+        return None
+    before, why = stale
+    for candidate in {path, result_path(grid.results_dir, config, spec.checkpoint, "fixed")}:
+        if candidate.is_file() and str(_load(candidate).get("created", "")) < before:
+            return f"{transform}'s results before {before} are stale ({why})"
+    return None
+
+
 def _derive(path: Path, config: dict, spec: RunSpec, grid: _Grid) -> dict | None:
     """The result under the grid's threshold rule from the same run's ``fixed`` result, if there is one.
 
@@ -226,25 +242,29 @@ def _run_one(spec: RunSpec, cfg, run_dir: Path, name: str, grid: _Grid) -> GridR
     earlier = grid.done.get(path)
     if earlier is not None and earlier.result is not None:  # the same run and checkpoint twice (3 m = full)
         return GridRun(spec, earlier.result, path, "reused")
-    if path.is_file() and not grid.retrain:
+    stale = _stale_reason(spec.transform, path, config, spec, grid)
+    if stale:
+        say(f"bevkit compare: {name}: not reusing {path}: {stale}; training again")
+    retrain = grid.retrain or stale is not None
+    if path.is_file() and not retrain:
         say(f"bevkit compare: {name}: reusing {path}")
         return GridRun(spec, _load(path), path, "reused")
-    derived = None if grid.retrain else _derive(path, config, spec, grid)
+    derived = None if retrain else _derive(path, config, spec, grid)
     if derived is not None:
         say(f"bevkit compare: {name}: {grid.threshold_rule} from the fixed-rule result of the run, {path}")
         return GridRun(spec, derived, path, "derived")
     ckpt = _checkpoint_file(run_dir, spec.checkpoint)
     action = "evaluated"
-    if grid.retrain or spec.checkpoint == "final" or not _finished(ckpt, spec.checkpoint):
+    if retrain or spec.checkpoint == "final" or not _finished(ckpt, spec.checkpoint):
         from bevkit.train.trainer import Trainer  # compare trains only a run that has no result
 
         # A finished run resumes to a no-op, a partial one resumes where it stopped.
         overrides = [*spec.overrides, f"train.out_dir={run_dir}", "train.progress=false"]
-        cfg = build_config(overrides + (["train.resume=never"] if grid.retrain else []))
+        cfg = build_config(overrides + (["train.resume=never"] if retrain else []))
         before = _step(run_dir)
         say(f"bevkit compare: {name}: training in {run_dir}")
         trained = Trainer(cfg, log=say).fit()
-        action = "trained" if grid.retrain or trained.steps != before else "evaluated"
+        action = "trained" if retrain or trained.steps != before else "evaluated"
     if not _finished(ckpt, spec.checkpoint):
         raise CompareError(
             f"run {run_dir} ended without a finished {spec.checkpoint!r} checkpoint at {ckpt}; "

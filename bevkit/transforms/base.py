@@ -209,6 +209,10 @@ class ViewTransform(nn.Module):
     needs_images: ClassVar[bool] = False
     needs_feature_pyramid: ClassVar[bool] = False
     wants_reference_depth: ClassVar[bool] = False
+    #: ``(UTC time, why)``: results created before it came from code with a bug that changed
+    #: them under an unchanged config (so an unchanged run key); ``bevkit compare`` retrains them
+    #: instead of reusing them. None: every result of the transform stands.
+    results_stale_before: ClassVar[tuple[str, str] | None] = None
 
     def __init__(self, config: Any = None, *, in_channels: int, grid: BEVGrid) -> None:
         super().__init__()

@@ -203,3 +203,21 @@ def test_committed_tables_re_render_byte_identically(folder, tmp_path, monkeypat
         if before_the_rules:
             fresh = _as_before_the_rules(fresh, ext)
         assert fresh == (folder / name).read_text(), name
+
+
+def test_compare_would_retrain_the_splat2bev_results_from_before_its_generator_fix():
+    """The committed Splat2BEV results of the main tables came from the generator that ignored
+    its scale rule, those of ``footprint-fixed`` from the fixed one; ``results_stale_before``
+    separates them, so a later compare retrains the first and reuses the second."""
+    from bevkit.transforms.splat2bev import Splat2BEVTransform
+
+    before, _ = Splat2BEVTransform.results_stale_before
+
+    def created(folder: Path) -> list[str]:
+        manifest = json.loads((folder / "compare.json").read_text())
+        runs = [r for r in manifest["runs"] if r["transform"] == "splat2bev"]
+        return [json.loads((folder / r["result"]).read_text())["created"] for r in runs]
+
+    old, fixed = created(DOCS), created(DOCS / "footprint-fixed")
+    assert len(old) == len(fixed) == 3
+    assert all(c < before for c in old) and all(c >= before for c in fixed)

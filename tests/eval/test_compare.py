@@ -122,6 +122,35 @@ def test_a_second_compare_reuses_the_results(setup):
     assert again.terminal == first.terminal
 
 
+def test_a_result_older_than_a_declared_fix_is_trained_again(setup, tmp_path, monkeypatch):
+    """A transform that declares its results before a fix stale (Splat2BEV's generator bug) gets
+    them retrained, from scratch; a result made after the fix is reused."""
+    import shutil
+
+    from bevkit.transforms.lss import LSSTransform
+
+    kwargs, first, _ = setup
+    kwargs = dict(kwargs, results_dir=tmp_path / "results", runs_dir=tmp_path / "runs")
+    shutil.copytree(setup[0]["results_dir"], kwargs["results_dir"])
+    shutil.copytree(setup[0]["runs_dir"], kwargs["runs_dir"])
+    lss_before = next(r for r in first.runs if r.spec.transform == "lss").result["created"]
+    monkeypatch.setattr(LSSTransform, "results_stale_before", ("2999-01-01T00:00:00+00:00", "a test's bug"))
+    messages = []
+    again = run_compare(**kwargs, progress=False, log=messages.append)
+    assert [(r.spec.transform, r.action) for r in again.runs] == [("lss", "trained"), ("simplebev", "reused")]
+    assert any(
+        "not reusing" in m and "lss's results before 2999-01-01" in m and "a test's bug" in m
+        for m in messages
+    )
+    lss = next(r for r in again.runs if r.spec.transform == "lss")
+    assert lss.result["created"] >= lss_before and lss.result["checkpoint"]["step"] == 1  # trained anew
+    monkeypatch.setattr(LSSTransform, "results_stale_before", ("2000-01-01T00:00:00+00:00", "long fixed"))
+    assert [r.action for r in run_compare(**kwargs, progress=False, log=lambda m: None).runs] == [
+        "reused",
+        "reused",
+    ]
+
+
 def test_compare_refuses_mismatched_protocols_unless_asked_to_footnote(setup, tmp_path):
     kwargs, first, _ = setup
     lss = next(r for r in first.runs if r.spec.transform == "lss")

@@ -104,6 +104,10 @@ class Splat2BEVTransform(ViewTransform):
     Config = Splat2BEVConfig
     needs_images = True
     wants_reference_depth = True  # L_depth: exact depth on the synthetic world, lidar on nuScenes
+    results_stale_before = (
+        "2026-12-24T00:00:00+00:00",
+        "its generator used the pixel footprint whatever transform.scale_footprint said",
+    )
 
     def __init__(self, config=None, *, in_channels: int, grid: BEVGrid) -> None:
         super().__init__(config, in_channels=in_channels, grid=grid)
