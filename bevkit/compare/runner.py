@@ -187,19 +187,19 @@ def _load(path: Path) -> dict:
         raise CompareError(f"{e}; delete it or pass --retrain") from None
 
 
-def _stale_reason(transform: str, path: Path, config: dict, spec: RunSpec, grid: _Grid) -> str | None:
+def _stale_reason(path: Path, config: dict, spec: RunSpec, grid: _Grid) -> str | None:
     """Why the run's stored result (under the grid's rule, or the fixed rule it would be derived
     from) must not be reused: it predates a fix the transform declares
     (``ViewTransform.results_stale_before``). None when there is none, or nothing stale."""
     from bevkit.transforms.registry import get_transform_class
 
-    stale = get_transform_class(transform).results_stale_before
+    stale = get_transform_class(spec.transform).results_stale_before
     if stale is None or grid.retrain:
         return None
     before, why = stale
     for candidate in {path, result_path(grid.results_dir, config, spec.checkpoint, "fixed")}:
         if candidate.is_file() and str(_load(candidate).get("created", "")) < before:
-            return f"{transform}'s results before {before} are stale ({why})"
+            return f"{spec.transform}'s results before {before} are stale ({why})"
     return None
 
 
@@ -242,7 +242,7 @@ def _run_one(spec: RunSpec, cfg, run_dir: Path, name: str, grid: _Grid) -> GridR
     earlier = grid.done.get(path)
     if earlier is not None and earlier.result is not None:  # the same run and checkpoint twice (3 m = full)
         return GridRun(spec, earlier.result, path, "reused")
-    stale = _stale_reason(spec.transform, path, config, spec, grid)
+    stale = _stale_reason(path, config, spec, grid)
     if stale:
         say(f"bevkit compare: {name}: not reusing {path}: {stale}; training again")
     retrain = grid.retrain or stale is not None
