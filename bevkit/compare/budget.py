@@ -16,7 +16,12 @@ half its minutes. The steps per epoch that fill M minutes over the run's stages 
     steps_per_epoch = floor(M * 60 / sum over stages of (stage epochs * seconds per step))
 
 so a staged transform (Splat2BEV: pretrain, head, joint, each with its own epochs and cost per
-step) is scaled as a whole. The run gets ``train.max_steps_per_epoch=<steps_per_epoch>`` and
+step) is scaled as a whole. An epoch never holds more than one pass over the training set: where
+M minutes fill more, every stage's epochs are multiplied by the smallest whole ``k`` that brings
+the steps per epoch back within one pass (``train.epochs_scale=k``, the stage ratios kept), and the
+steps per epoch are recomputed for the scaled epochs, so the run still fills M minutes, to within
+one step per epoch, on a fast machine as on a slow one. The run gets
+``train.max_steps_per_epoch=<steps_per_epoch>`` and
 ``train.budget=time=<M>min`` (so its run key differs from an equal-steps run of the same
 length); the timing is kept in ``<results_dir>/budget/`` and reused by later compares on the
 same machine (a grid completed in pieces keeps its steps and run keys), and recorded in every
@@ -45,6 +50,7 @@ __all__ = [
     "WARMUP_STEPS",
     "Budget",
     "check_budget_options",
+    "fill_minutes",
     "parse_budget",
     "steps_per_epoch_for",
     "time_budget_specs",
@@ -88,15 +94,18 @@ def parse_budget(spec) -> Budget:
 
 
 def check_budget_options(budget: Budget, max_steps_per_epoch: int | None, overrides) -> None:
-    """A time budget sets the steps per epoch itself: refuse a user's steps per epoch next to it."""
+    """A time budget sets the steps per epoch and the epochs' scale itself: refuse a user's next to it."""
     if not budget.is_time:
         return
-    given = max_steps_per_epoch is not None or any(
-        str(o).split("=", 1)[0].strip().lstrip("+") == "train.max_steps_per_epoch" for o in overrides or ()
-    )
-    if given:
+    keys = {str(o).split("=", 1)[0].strip().lstrip("+") for o in overrides or ()}
+    if max_steps_per_epoch is not None or "train.max_steps_per_epoch" in keys:
         raise CompareError(
             "--budget time=... sets train.max_steps_per_epoch itself; drop --max-steps-per-epoch "
+            "(or use --budget steps)"
+        )
+    if "train.epochs_scale" in keys:
+        raise CompareError(
+            "--budget time=... sets train.epochs_scale itself; drop train.epochs_scale "
             "(or use --budget steps)"
         )
 
@@ -105,6 +114,21 @@ def steps_per_epoch_for(minutes: float, seconds_per_step: dict, stage_epochs: di
     """The steps per epoch that fill ``minutes``: ``floor(60 M / sum_s epochs_s * seconds_s)``."""
     seconds_per_epoch_step = sum(stage_epochs[s] * seconds_per_step[s] for s in stage_epochs)
     return int(minutes * 60.0 // seconds_per_epoch_step)
+
+
+def fill_minutes(minutes: float, seconds_per_step: dict, stage_epochs: dict, natural: int) -> tuple[int, int]:
+    """``(steps_per_epoch, epochs_scale)`` that fill ``minutes`` with at most ``natural`` steps an epoch.
+
+    ``natural`` is one pass over the training set. Where the minutes hold more, every stage's
+    epochs are scaled by the smallest whole ``k`` with ``ceil(per_epoch / k) <= natural``, the ratios
+    between stages kept, and the steps per epoch recomputed for the scaled epochs.
+    """
+    per_epoch = steps_per_epoch_for(minutes, seconds_per_step, stage_epochs)
+    scale = max(1, -(-per_epoch // natural))
+    if scale == 1:
+        return per_epoch, 1
+    scaled = {s: e * scale for s, e in stage_epochs.items()}
+    return min(natural, steps_per_epoch_for(minutes, seconds_per_step, scaled)), scale
 
 
 # ----------------------------------------------------------------------------- the warm-up
@@ -199,33 +223,36 @@ def time_budget_specs(specs: list[RunSpec], budget: Budget, results_dir, runs_di
     out = []
     for spec in specs:
         timing, name = _timing(spec, Path(results_dir), Path(runs_dir), log)
-        per_epoch = steps_per_epoch_for(budget.minutes, timing["seconds_per_step"], timing["stage_epochs"])
-        if per_epoch < 1:
+        per_step = timing["seconds_per_step"]
+        steps, scale = fill_minutes(
+            budget.minutes, per_step, timing["stage_epochs"], timing["natural_steps_per_epoch"]
+        )
+        if steps < 1:
             raise CompareError(
                 f"{budget.minutes:g} min do not fit one step per epoch of {spec.label} "
-                f"(seconds per step {timing['seconds_per_step']}, epochs {timing['stage_epochs']}); "
+                f"(seconds per step {per_step}, epochs {timing['stage_epochs']}); "
                 "give more minutes or fewer --epochs"
             )
-        steps = min(per_epoch, timing["natural_steps_per_epoch"])
-        if steps < per_epoch:
+        epochs = {s: e * scale for s, e in timing["stage_epochs"].items()}
+        if scale > 1:
             log(
-                f"bevkit compare: {spec.label}: an epoch has only {steps} steps, the budget would fill "
-                f"{per_epoch}; it uses less than {budget.minutes:g} min (raise --epochs to fill it)"
+                f"bevkit compare: {spec.label}: {budget.minutes:g} min hold more than one pass over the "
+                f"training set per epoch; every stage's epochs x {scale} ({epochs}), {steps} steps each"
             )
-        seconds = sum(
-            timing["stage_epochs"][s] * timing["seconds_per_step"][s] for s in timing["stage_epochs"]
-        )
         record = {
             "minutes": budget.minutes,
             "machine": timing["machine"],
             "steps_per_epoch": steps,
-            "planned_steps": steps * sum(timing["stage_epochs"].values()),
-            "seconds_per_step": timing["seconds_per_step"],
-            "stage_epochs": timing["stage_epochs"],
+            "planned_steps": steps * sum(epochs.values()),
+            "seconds_per_step": per_step,
+            "stage_epochs": epochs,
+            "epochs_scale": scale,
             "warmup": timing["warmup"],
-            "estimated_minutes": round(steps * seconds / 60.0, 3),
+            "estimated_minutes": round(steps * sum(epochs[s] * per_step[s] for s in epochs) / 60.0, 3),
             "timing": name,
         }
-        extra = (f"train.budget={budget.setting}", f"train.max_steps_per_epoch={steps}")
+        extra = [f"train.budget={budget.setting}", f"train.max_steps_per_epoch={steps}"]
+        if scale > 1:  # left out at 1, so runs that fit keep the run keys they had before scaling existed
+            extra.append(f"train.epochs_scale={scale}")
         out.append(replace(spec, overrides=(*spec.overrides, *extra), budget=record))
     return out

@@ -191,6 +191,9 @@ class TrainConfig:
     # The transform's pictures (Splat2BEV: re-rendered views, BEV splat) every N steps; 0 = stage ends only.
     pictures_every: int = 0
     max_steps_per_epoch: int | None = None
+    # Every stage's epochs times this (the stage ratios kept). A time budget raises it when its
+    # minutes hold more than one pass over the training set per epoch (bevkit compare --budget).
+    epochs_scale: int = 1
     # What the run's length was set by, recorded only (the trainer follows epochs and max_steps_per_epoch):
     # "steps" (equal optimisation steps) or "time=<M>min" (bevkit compare --budget time=M chose the steps).
     budget: str = "steps"
@@ -381,7 +384,7 @@ def _validate(cfg: RunConfig) -> None:
         cfg.train.stages = list(cfg.train.stages)
     cfg.data.protocol.validate()
     parse_every(cfg.train.checkpoint_every)
-    for key in ("epochs", "log_every", "accumulate"):
+    for key in ("epochs", "epochs_scale", "log_every", "accumulate"):
         if getattr(cfg.train, key) < 1:
             raise ConfigError(f"train.{key}={getattr(cfg.train, key)} must be at least 1")
     if cfg.train.val_every < 0:

@@ -106,7 +106,11 @@ _SAME_WEIGHTS = {("train", "val_every"): (0, 1)}
 
 # Fields added to the config after results existed, with the value every earlier run had: left
 # out of the run key while they hold it (a default-budget run keeps the key it had before).
-_ADDED_FIELDS = {("train", "budget"): "steps", ("loss", "multiclass"): "pon_bce"}
+_ADDED_FIELDS = {
+    ("train", "budget"): "steps",
+    ("train", "epochs_scale"): 1,
+    ("loss", "multiclass"): "pon_bce",
+}
 # Top-level fields added likewise (``setting``: every earlier run was a surround one).
 _ADDED_TOP = {"setting": "surround"}
 # Sections added to the config after results existed: left out of the run key while they hold the

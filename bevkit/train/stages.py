@@ -14,13 +14,16 @@ __all__ = ["resolve_stages", "configure_stage", "apply_frozen_modes"]
 def resolve_stages(stages, train_cfg) -> list:
     """Fill the trainer defaults (``lr``/``epochs`` of ``None``) and keep the stages ``train.stages`` names.
 
+    Every stage's epochs are multiplied by ``train_cfg.epochs_scale`` (1 unless a time budget set it).
+
     The order of the transform's schedule is kept whatever order the user lists them in.
     """
     filled = []
     for s in stages:
         lr = {k: (train_cfg.lr if v is None else v) for k, v in s.lr.items()}
         lr.setdefault("default", train_cfg.lr)
-        filled.append(replace(s, lr=lr, epochs=train_cfg.epochs if s.epochs is None else s.epochs))
+        epochs = train_cfg.epochs if s.epochs is None else s.epochs
+        filled.append(replace(s, lr=lr, epochs=epochs * train_cfg.epochs_scale))
     if train_cfg.stages is None:
         return filled
     names = [s.name for s in filled]

@@ -438,9 +438,12 @@ def test_a_time_budget_times_a_real_warm_up_once(tiny_world, tmp_path, monkeypat
     assert timing["stage_epochs"] == {"train": 4} and timing["natural_steps_per_epoch"] == 6  # 6 samples
     per_step = timing["seconds_per_step"]["train"]
     assert per_step > 0 and list((tmp_path / "runs").iterdir()) == []  # the scratch run is gone
-    # 10 min over 4 epochs of one stage, at most an epoch's 6 batches, by hand.
-    steps = min(int(600 // (4 * per_step)), 6)
-    assert build_config(list(timed.overrides)).train.max_steps_per_epoch == steps
+    # 10 min over 4 epochs of one stage, at most an epoch's 6 batches, more epochs if they hold
+    # more, by hand.
+    scale = -(-int(600 // (4 * per_step)) // 6)
+    steps = min(int(600 // (4 * scale * per_step)), 6)
+    cfg = build_config(list(timed.overrides))
+    assert (cfg.train.max_steps_per_epoch, cfg.train.epochs_scale) == (steps, scale)
     assert timed.budget["seconds_per_step"] == {"train": per_step} and timed.budget["timing"] == (
         f"budget/{file.name}"
     )

@@ -15,6 +15,7 @@ from bevkit.compare.budget import (
     Budget,
     _seconds_per_step,
     check_budget_options,
+    fill_minutes,
     parse_budget,
     steps_per_epoch_for,
     time_budget_specs,
@@ -285,6 +286,25 @@ def test_budget_options_and_the_steps_that_fill_the_minutes():
     assert steps_per_epoch_for(1.0, {"train": 0.25}, {"train": 4}) == 60
 
 
+def test_a_time_budget_adds_whole_epochs_where_its_minutes_hold_more_than_one_pass():
+    # LSS on the AMD machine: 1 s a step, 4 epochs of at most 90 batches. 10 min fill 150 steps an
+    # epoch; twice the epochs (8) at 75 steps fill them: 600 steps, where the cap at 90 gave 360.
+    assert fill_minutes(10.0, {"train": 1.0}, {"train": 4}, 90) == (75, 2)
+    # Within one pass: nothing scaled (the run keys of such runs stay those of before).
+    assert fill_minutes(10.0, {"train": 2.0}, {"train": 4}, 90) == (75, 1)
+    # Three times the pass: 3 x the epochs. Splat2BEV's stages keep their 1 : 2 : 1.
+    per_step = {"pretrain": 1.36, "head": 0.785, "joint": 1.46}
+    steps, scale = fill_minutes(10.0, per_step, {"pretrain": 1, "head": 2, "joint": 1}, 40)
+    one_step_each = 1.36 + 2 * 0.785 + 1.46  # 4.39 s; 600 s fill 136 of them, 3.4 passes of 40
+    assert scale == 4 and steps == int(600 // (4 * one_step_each)) == 34
+    # The minutes are filled to within one step per epoch, and never a second pass per epoch.
+    for sec in (0.037, 0.3, 0.999, 1.7, 4.1, 9.0):  # off the exact quotients (float floors)
+        steps, scale = fill_minutes(7.0, {"train": sec}, {"train": 3}, 50)
+        assert 1 <= steps <= 50 and 3 * scale * steps * sec <= 420 < 3 * scale * (steps + 1) * sec
+    with pytest.raises(CompareError, match="sets train.epochs_scale itself"):
+        check_budget_options(Budget(5), None, ["train.epochs_scale=2"])
+
+
 def test_seconds_per_step_come_from_consecutive_steps_after_the_warm_up(tmp_path):
     assert (WARMUP_STEPS, TIMED_STEPS) == (4, 5)
     rows = ["time,stage,epoch,step,split,name,value"]
@@ -316,10 +336,13 @@ def test_a_time_budget_sets_and_records_the_steps_per_epoch(monkeypatch, tmp_pat
     (spec,) = build_grid("vehicle", ["splat2bev"], "224x480")
     (timed,) = time_budget_specs([spec], Budget(1.0), tmp_path, tmp_path, log=lambda m: None)
     cfg = build_config(list(timed.overrides))
-    # 46 steps per epoch fill the minute, but an epoch has only 40 batches: 40, and 40 * 1.3 s used.
-    assert cfg.train.max_steps_per_epoch == 40 and cfg.train.budget == "time=1min"
-    assert timed.budget["planned_steps"] == 160
-    assert timed.budget["estimated_minutes"] == pytest.approx(40 * 1.3 / 60, abs=1e-3)
+    # 46 steps per epoch fill the minute, but an epoch has only 40 batches: the epochs double (2, 4,
+    # 2 of the three stages), whose one step each costs 2.6 s, and 60 s fit 23 of those.
+    assert cfg.train.max_steps_per_epoch == 23 and cfg.train.budget == "time=1min"
+    assert cfg.train.epochs_scale == 2 and timed.budget["epochs_scale"] == 2
+    assert timed.budget["stage_epochs"] == {"pretrain": 2, "head": 4, "joint": 2}
+    assert timed.budget["planned_steps"] == 23 * 8
+    assert timed.budget["estimated_minutes"] == pytest.approx(23 * 2.6 / 60, abs=1e-3)
     assert run_key(config_to_dict(cfg)) != run_key(config_to_dict(build_config(list(spec.overrides))))
     with pytest.raises(CompareError, match="do not fit one step"):
         time_budget_specs([spec], Budget(0.01), tmp_path, tmp_path, log=lambda m: None)

@@ -189,3 +189,7 @@ def test_run_key_of_an_older_config_survives_the_new_settings():
     assert run_key(config_to_dict(build_config(["transform=lss", "train.checkpoint_every=off"]))) == run_key(
         old
     )
+    # train.epochs_scale came later: 1 keeps the key, another value is another run.
+    old["train"].pop("epochs_scale")
+    assert run_key(new) == run_key(old)
+    assert run_key(config_to_dict(build_config(["transform=lss", "train.epochs_scale=2"]))) != run_key(old)

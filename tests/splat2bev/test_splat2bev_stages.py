@@ -186,6 +186,10 @@ def test_ablation_switches_are_plain_config_keys():
     chosen = resolve_stages(vt.stages(), cfg.train)
     assert [s.name for s in chosen] == ["pretrain", "joint"]
     assert [s.name for s in resolve_stages(vt.stages(), TrainConfig())] == ["pretrain", "head", "joint"]
+    # A time budget's epochs_scale multiplies every stage's epochs, keeping the 1 : 2 : 1 of the preset.
+    scaled = resolve_stages(vt.stages(), TrainConfig(epochs_scale=3))
+    assert [s.epochs for s in scaled] == [3 * s.epochs for s in resolve_stages(vt.stages(), TrainConfig())]
+    assert [s.epochs for s in scaled] == [3, 6, 3]
     with pytest.raises(ValueError, match="reconstruction must be one of"):
         Splat2BEVConfig(reconstruction="sometimes")
     with pytest.raises(ValueError, match="divisible by 8"):

@@ -199,6 +199,10 @@ def _time_budget_notes(sources: list[RowSource]) -> list[str]:
                 f"s per step: {per_step} (timed over {warm.get('timed_steps')} steps after "
                 f"{warm.get('steps')} warm-up steps per stage), about {b.get('estimated_minutes', 0):.1f} min"
             )
+            scale = int(b.get("epochs_scale") or 1)
+            if scale > 1:
+                epochs = ", ".join(f"{k} {v}" for k, v in (b.get("stage_epochs") or {}).items())
+                line += f"; epochs x {scale} to fill the minutes within one pass per epoch ({epochs})"
             if line not in out:
                 out.append(line)
     return out
