@@ -220,7 +220,7 @@ def _timing(spec: RunSpec, results_dir: Path, runs_dir: Path, log) -> tuple[dict
 def time_budget_specs(specs: list[RunSpec], budget: Budget, results_dir, runs_dir, log=None) -> list[RunSpec]:
     """The specs with the steps per epoch that fill ``budget.minutes``, and what was measured for them."""
     log = log or logger.info
-    out = []
+    out, said = [], set()
     for spec in specs:
         timing, name = _timing(spec, Path(results_dir), Path(runs_dir), log)
         per_step = timing["seconds_per_step"]
@@ -234,7 +234,8 @@ def time_budget_specs(specs: list[RunSpec], budget: Budget, results_dir, runs_di
                 "give more minutes or fewer --epochs"
             )
         epochs = {s: e * scale for s, e in timing["stage_epochs"].items()}
-        if scale > 1:
+        if scale > 1 and (spec.label, scale) not in said:  # once per row, not per seed
+            said.add((spec.label, scale))
             log(
                 f"bevkit compare: {spec.label}: {budget.minutes:g} min hold more than one pass over the "
                 f"training set per epoch; every stage's epochs x {scale} ({epochs}), {steps} steps each"

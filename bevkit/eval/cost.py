@@ -214,9 +214,14 @@ def _memory_probe(spec_path: str) -> None:
     spec = json.loads(Path(spec_path).read_text())
     torch.set_num_threads(int(spec["threads"]))
     import bevkit.transforms.bev_model  # noqa: F401 - code is imported before the baseline, like torch
+    from bevkit.render.numba_runtime import ready_all
     from bevkit.transforms.registry import get_transform_class
 
     get_transform_class(spec["config"]["transform_name"])  # its module too: code is not the model's memory
+    # Its compiled kernels too (numba loads them on first use): once per process, not per forward.
+    # Before 2026-12-24 they loaded inside the measured pass and, the first call being under
+    # inference mode, failed to the torch paths (KernelProbe).
+    ready_all(torch.float32)
 
     gc.collect()
     baseline_kb = _read_status_kb("VmRSS")

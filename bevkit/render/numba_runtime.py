@@ -30,7 +30,19 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-__all__ = ["MAX_WORKERS", "KernelProbe", "as_numpy", "kernel_call", "prefaulted", "workers"]
+#: Every :class:`KernelProbe` created in this process (one per optional kernel module imported).
+PROBES: list[KernelProbe] = []
+
+__all__ = [
+    "MAX_WORKERS",
+    "PROBES",
+    "KernelProbe",
+    "as_numpy",
+    "kernel_call",
+    "prefaulted",
+    "ready_all",
+    "workers",
+]
 
 # Kernels keep one gradient buffer per worker: cap the count so many-core machines stay bounded.
 MAX_WORKERS = 8
@@ -78,11 +90,18 @@ def prefaulted(shape, dtype, fill=0) -> np.ndarray:
     return out
 
 
+def ready_all(dtype: torch.dtype = torch.float32) -> None:
+    """Compile or load every optional kernel imported so far (e.g. before a memory baseline)."""
+    for probe in PROBES:
+        probe.ready(dtype)
+
+
 class KernelProbe:
     """Whether one optional compiled kernel works in this process, checked once per dtype.
 
-    ``probe(dtype)`` runs the kernel on a tiny input, forward and backward (under
-    ``enable_grad``: the first call may come during evaluation); it compiles the kernels or loads
+    ``probe(dtype)`` runs the kernel on a tiny input, forward and backward (outside inference
+    mode and under ``enable_grad``: the first call may come during an evaluation's
+    ``torch.inference_mode()``, where a backward is impossible); it compiles the kernels or loads
     them from numba's disk cache. The first failure is one warning line, ``"<what> failed
     (<exception's first line>); using <fallback>"``, and :meth:`ready` is False from then on.
     """
@@ -91,6 +110,7 @@ class KernelProbe:
         self.what, self.fallback, self._probe = what, fallback, probe
         self.broken: str | None = None  # why the kernel is not used in this process, or None
         self.ready_dtypes: set[torch.dtype] = set()
+        PROBES.append(self)
 
     def ready(self, dtype: torch.dtype, stacklevel: int = 2) -> bool:
         """True when the kernel ran for ``dtype``; False (one warning, the first time) if it failed.
@@ -102,7 +122,7 @@ class KernelProbe:
         if dtype in self.ready_dtypes:
             return True
         try:
-            with torch.enable_grad():
+            with torch.inference_mode(False), torch.enable_grad():
                 self._probe(dtype)
         except Exception as exc:  # noqa: BLE001 - any failure of an optional kernel means "use torch"
             first_line = str(exc).splitlines()[0] if str(exc) else ""
