@@ -380,7 +380,7 @@ def _preview_rows(runs: list[GridRun], size) -> list[tuple[str, dict]]:
 def _write_pictures(
     files: dict, out_dir: Path, runs: list[GridRun], tasks, size, max_samples: int, log
 ) -> None:
-    from bevkit.eval.plots import plot_iou_bars, plot_iou_vs_latency, plot_predictions
+    from bevkit.eval.plots import plot_class_predictions, plot_iou_bars, plot_iou_vs_latency, plot_predictions
 
     rows, seen = [], set()
     for r in runs:
@@ -396,11 +396,10 @@ def _write_pictures(
         files["iou_bars.png"] = plot_iou_bars(rows, tasks, out_dir / "iou_bars.png", title=title)
         files["iou_vs_latency.png"] = plot_iou_vs_latency(rows, tasks, out_dir / "iou_vs_latency.png")
     previews = _preview_rows(runs, size)
+    plot = plot_class_predictions if list(tasks) == [PON_TASK] else plot_predictions
     if previews:
         try:
-            files["predictions.png"] = plot_predictions(
-                previews, out_dir / "predictions.png", max_samples=max_samples
-            )
+            files["predictions.png"] = plot(previews, out_dir / "predictions.png", max_samples=max_samples)
         except ValueError as e:  # e.g. rows evaluated on different samples
             (log or logger.warning)(f"bevkit compare: no prediction picture: {e}")
 

@@ -138,6 +138,50 @@ class _Preview:
         )
 
 
+@dataclass
+class _ClassPreview:
+    """PON's setting: the first few camera samples' thumbnails, 14-class targets and probabilities.
+
+    Saved as a preview whose "tasks" are PON's classes (one camera per sample), so the same
+    file format and loader serve both settings.
+    """
+
+    size: int
+    tokens: list[str] = field(default_factory=list)
+    images: list[torch.Tensor] = field(default_factory=list)
+    labels: list[torch.Tensor] = field(default_factory=list)
+    valid: list[torch.Tensor] = field(default_factory=list)
+    probs: list[torch.Tensor] = field(default_factory=list)
+
+    def add(self, batch, logits: torch.Tensor) -> None:
+        """``logits [B, 14, X, Y]`` (bev) of ``batch``, whose ``classes`` hold ``labels [B, 14, X, Y]``
+        and ``valid [B, X, Y]``."""
+        keys = batch.item_keys or batch.sample_tokens
+        for j in range(batch.batch_size):
+            if len(self.tokens) >= self.size:
+                return
+            self.tokens.append(keys[j])  # "<sample token>/<camera>": a keyframe has six samples
+            self.images.append(_thumbnail(batch.images[j].cpu()))
+            self.labels.append(batch.classes.labels[j].cpu() > 0.5)
+            self.valid.append(batch.classes.valid[j].cpu() > 0.5)
+            self.probs.append(torch.sigmoid(logits[j]).cpu())
+
+    def save(self, path: Path, grid) -> Path | None:
+        if not self.tokens:
+            return None
+        labels, probs = torch.stack(self.labels).numpy(), torch.stack(self.probs).numpy()
+        valid = torch.stack(self.valid).numpy()
+        return save_preview(
+            path,
+            sample_tokens=self.tokens,
+            images=torch.stack(self.images).numpy(),
+            targets={c: {"seg": labels[:, k], "valid": valid} for k, c in enumerate(PON_CLASSES)},
+            probs={c: probs[:, k] for k, c in enumerate(PON_CLASSES)},
+            camera_names=["camera"],
+            grid=grid,
+        )
+
+
 def _thumbnail(images: torch.Tensor, width: int = 240) -> torch.Tensor:
     """``[N, 3, H, W]`` in [0, 1] -> ``[N, h, w, 3]`` uint8 with ``w = width``."""
     H, W = images.shape[-2:]
@@ -240,8 +284,10 @@ def _accumulate(run: _Run, dataset, thresholds, preview: _Preview, progress: boo
     return metrics
 
 
-def _accumulate_classes(run: _Run, dataset, thresholds, progress: bool) -> dict[float, MultiClassIoU]:
-    """PON's setting: one pass over the split, a :class:`MultiClassIoU` per threshold."""
+def _accumulate_classes(
+    run: _Run, dataset, thresholds, preview: _ClassPreview, progress: bool
+) -> dict[float, MultiClassIoU]:
+    """PON's setting: one pass over the split, a :class:`MultiClassIoU` per threshold, and the preview."""
     cfg = run.cfg
     metrics = {t: MultiClassIoU(PON_CLASSES, threshold=t).to(run.device) for t in thresholds}
     with _progress(cfg, dataset, progress) as bar, torch.inference_mode():
@@ -250,6 +296,7 @@ def _accumulate_classes(run: _Run, dataset, thresholds, progress: bool) -> dict[
             logits = run.model(batch).preds["classes"]["seg"].float()
             for metric in metrics.values():
                 metric.update(logits, batch.classes.labels, batch.classes.valid)
+            preview.add(batch, logits)
             bar.update(batch.batch_size)
     return metrics
 
@@ -431,11 +478,10 @@ def evaluate_checkpoint(
     run = _load_run(checkpoint, overrides)
     dataset, root = _validation_data(run.cfg, progress)
     pon = run.cfg.setting == "pon"
-    # PON's setting has no preview picture yet (a multi-class map picture is future work).
-    preview = _Preview(list(run.cfg.tasks), 0 if pon else preview_samples)
+    preview = _ClassPreview(preview_samples) if pon else _Preview(list(run.cfg.tasks), preview_samples)
     t0 = time.perf_counter()
     if pon:
-        metrics = _accumulate_classes(run, dataset, thresholds, progress)
+        metrics = _accumulate_classes(run, dataset, thresholds, preview, progress)
     else:
         metrics = _accumulate(run, dataset, thresholds, preview, progress)
     eval_seconds = time.perf_counter() - t0
@@ -443,7 +489,11 @@ def evaluate_checkpoint(
     cost = _measure_cost(run, first, warmup, runs, measure_memory, log)
     path = result_path(results_dir, run.config, run.tag, threshold_rule)
     camera_names = first.get("camera_channels") or dataset.cameras
-    preview_path = preview.save(path.with_suffix(".preview.npz"), camera_names, run.cfg.data.grid)
+    preview_file = path.with_suffix(".preview.npz")
+    if pon:
+        preview_path = preview.save(preview_file, run.cfg.data.grid)
+    else:
+        preview_path = preview.save(preview_file, camera_names, run.cfg.data.grid)
     result = _result(run, metrics, thresholds, cost, {**dataset.identity(), "root": str(root)})
     result.update(eval_seconds=eval_seconds, preview=preview_path.name if preview_path else None)
     result["budget"] = _budget_record(run, budget)

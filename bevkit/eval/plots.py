@@ -28,6 +28,7 @@ __all__ = [
     "save_preview",
     "load_preview",
     "plot_predictions",
+    "plot_class_predictions",
     "plot_iou_bars",
     "plot_iou_vs_latency",
     "headline_visibility",
@@ -171,6 +172,22 @@ def _draw_sample(fig: Figure, gs, i: int, previews: list[tuple[str, dict]], exte
             ax.set_title(title, fontsize=9)
 
 
+def _check_same_samples(previews: list[tuple[str, dict]], caller: str) -> dict:
+    """The first preview, once every preview shows its samples on its grid (else a one-line error)."""
+    if not previews:
+        raise ValueError(f"{caller} needs at least one (label, preview) pair")
+    label0, first = previews[0]
+    for label, p in previews[1:]:
+        if p["sample_tokens"] != first["sample_tokens"]:
+            raise ValueError(
+                f"previews of {label0!r} and {label!r} show different samples; evaluate both on "
+                "the same validation split"
+            )
+        if p["grid"] != first["grid"]:
+            raise ValueError(f"previews of {label0!r} and {label!r} are on different BEV grids")
+    return first
+
+
 def plot_predictions(previews: list[tuple[str, dict]], out_path: str | Path, *, max_samples: int = 3) -> Path:
     """The six cameras, the targets and every row's prediction for the same samples, side by side.
 
@@ -183,17 +200,7 @@ def plot_predictions(previews: list[tuple[str, dict]], out_path: str | Path, *, 
     A prediction is drawn where ``sigmoid > 0.5`` (what the IoU counts), with the target's
     outline on top.
     """
-    if not previews:
-        raise ValueError("plot_predictions needs at least one (label, preview) pair")
-    label0, first = previews[0]
-    for label, p in previews[1:]:
-        if p["sample_tokens"] != first["sample_tokens"]:
-            raise ValueError(
-                f"previews of {label0!r} and {label!r} show different samples; evaluate both on "
-                "the same validation split"
-            )
-        if p["grid"] != first["grid"]:
-            raise ValueError(f"previews of {label0!r} and {label!r} are on different BEV grids")
+    first = _check_same_samples(previews, "plot_predictions")
     grid = first["grid"]
     tasks = first["tasks"]
     n = min(max_samples, len(first["sample_tokens"]))
@@ -227,6 +234,56 @@ def plot_predictions(previews: list[tuple[str, dict]], out_path: str | Path, *, 
         fontsize=8,
         frameon=False,
     )
+    return _save_figure(fig, out_path)
+
+
+def plot_class_predictions(
+    previews: list[tuple[str, dict]], out_path: str | Path, *, max_samples: int = 3
+) -> Path:
+    """PON's setting: each sample's camera, its 14-class targets and every row's prediction.
+
+    Args:
+        previews: ``[(label, load_preview(...)), ...]`` of PON-setting results, whose "tasks" are
+            PON's classes; all must show the same camera samples on the same grid.
+        out_path: the PNG to write.
+        max_samples: at most this many samples (rows of the figure).
+
+    A class is drawn where its ``sigmoid > 0.5`` (what the IoU counts), later classes of PON's
+    order on top (objects over map classes); cells outside the image or unseen by the lidar,
+    which no IoU counts, are drawn pale in every panel.
+    """
+    from bevkit.data.pon_visualize import CLASS_COLORS, class_overlay
+
+    first = _check_same_samples(previews, "plot_class_predictions")
+    classes, grid = first["tasks"], first["grid"]
+    n = min(max_samples, len(first["sample_tokens"]))
+    if n < 1:
+        raise ValueError("the previews hold no samples")
+    extent = (grid.y_bounds[1], grid.y_bounds[0], grid.x_bounds[0], grid.x_bounds[1])
+    ncols = 2 + len(previews)
+    fig = Figure(figsize=(3.4 + 2.4 * (ncols - 1) + 1.6, 2.6 * n + 0.6), dpi=100)
+    axes = fig.subplots(n, ncols, squeeze=False, gridspec_kw={"width_ratios": [1.4] + [1.0] * (ncols - 1)})
+    present = set()
+    for i in range(n):
+        valid = first["targets"][classes[0]]["valid"][i]
+        truth = np.stack([first["targets"][c]["seg"][i] for c in classes])
+        panels = [("ground truth", truth)]
+        panels += [(label, np.stack([p["probs"][c][i] > 0.5 for c in classes])) for label, p in previews]
+        axes[i, 0].imshow(first["images"][i][0])
+        axes[i, 0].set_title(first["sample_tokens"][i].rsplit("/", 1)[-1], fontsize=8)
+        for j, (title, labels) in enumerate(panels, start=1):
+            axes[i, j].imshow(class_overlay(labels, valid), extent=extent, interpolation="nearest")
+            present.update(c for k, c in enumerate(classes) if (labels[k] & valid).any())
+            if i == 0:
+                axes[i, j].set_title(title, fontsize=9)
+        for ax in axes[i]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    handles = [Patch(color=CLASS_COLORS[c], label=c.replace("_", " ")) for c in classes if c in present]
+    handles.append(Patch(color=(0.85, 0.85, 0.85), label="not counted (out of view, unseen)"))
+    fig.legend(handles=handles, loc="center right", fontsize=7, frameon=False)
+    fig.subplots_adjust(left=0.01, right=0.84, top=0.93, bottom=0.02, wspace=0.05, hspace=0.15)
+    fig.suptitle("PON's setting: forward up, the camera's left on the left; threshold 0.5", fontsize=9)
     return _save_figure(fig, out_path)
 
 

@@ -135,3 +135,34 @@ def test_the_trainer_lowers_pons_balanced_bce(pon_run):
     losses = [float(r["value"]) for r in rows]
     assert len(losses) == 12
     assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
+
+
+def test_a_pon_evaluation_keeps_a_preview_of_its_classes_and_draws_it(pon_run, tmp_path):
+    from bevkit.data.pon_dataset import collate_pon
+    from bevkit.eval.plots import load_preview, plot_class_predictions
+
+    world, _, evaluation = pon_run
+    preview = load_preview(evaluation.preview)
+    assert evaluation.result["preview"] == evaluation.preview.name
+    assert preview["tasks"] == list(PON_CLASSES) and preview["images"].shape[:2] == (3, 1)
+    # The first three val items, in order, through the checkpoint's model, by hand.
+    ckpt = torch.load(evaluation.result["checkpoint"]["path"], weights_only=True)
+    model = build_model_from_dict(ckpt["config"])
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    ds = PONDataset(world, SYNTHETIC_VERSION, "val", input_size=(96, 128), max_samples=6)
+    for i in range(3):
+        batch = collate_pon([ds[i]])
+        assert preview["sample_tokens"][i] == f"{ds[i]['sample_token']}/{ds[i]['camera']}"
+        with torch.no_grad():
+            prob = torch.sigmoid(model(batch).preds["classes"]["seg"])[0].numpy()
+        for k, c in enumerate(PON_CLASSES):
+            assert np.array_equal(preview["targets"][c]["seg"][i], batch.classes.labels[0, k].numpy() > 0.5)
+            assert np.array_equal(preview["targets"][c]["valid"][i], batch.classes.valid[0].numpy() > 0.5)
+            # 8-bit probabilities: within half a step of 1/255.
+            assert np.abs(preview["probs"][c][i] - prob[k]).max() <= 0.5 / 255 + 1e-6, c
+    out = plot_class_predictions([("a", preview), ("b", preview)], tmp_path / "p.png", max_samples=2)
+    assert out.stat().st_size > 10_000
+    other = {**preview, "sample_tokens": preview["sample_tokens"][::-1]}
+    with pytest.raises(ValueError, match="show different samples"):
+        plot_class_predictions([("a", preview), ("b", other)], tmp_path / "q.png")
