@@ -166,7 +166,7 @@ class _ClassPreview:
             self.valid.append(batch.classes.valid[j].cpu() > 0.5)
             self.probs.append(torch.sigmoid(logits[j]).cpu())
 
-    def save(self, path: Path, grid) -> Path | None:
+    def save(self, path: Path, camera_names, grid) -> Path | None:
         if not self.tokens:
             return None
         labels, probs = torch.stack(self.labels).numpy(), torch.stack(self.probs).numpy()
@@ -177,7 +177,7 @@ class _ClassPreview:
             images=torch.stack(self.images).numpy(),
             targets={c: {"seg": labels[:, k], "valid": valid} for k, c in enumerate(PON_CLASSES)},
             probs={c: probs[:, k] for k, c in enumerate(PON_CLASSES)},
-            camera_names=["camera"],
+            camera_names=camera_names,
             grid=grid,
         )
 
@@ -488,12 +488,9 @@ def evaluate_checkpoint(
     first = dataset[0]
     cost = _measure_cost(run, first, warmup, runs, measure_memory, log)
     path = result_path(results_dir, run.config, run.tag, threshold_rule)
-    camera_names = first.get("camera_channels") or dataset.cameras
-    preview_file = path.with_suffix(".preview.npz")
-    if pon:
-        preview_path = preview.save(preview_file, run.cfg.data.grid)
-    else:
-        preview_path = preview.save(preview_file, camera_names, run.cfg.data.grid)
+    # A PON sample is one camera, whichever it is (its name is in the preview's sample key).
+    camera_names = ["camera"] if pon else (first.get("camera_channels") or dataset.cameras)
+    preview_path = preview.save(path.with_suffix(".preview.npz"), camera_names, run.cfg.data.grid)
     result = _result(run, metrics, thresholds, cost, {**dataset.identity(), "root": str(root)})
     result.update(eval_seconds=eval_seconds, preview=preview_path.name if preview_path else None)
     result["budget"] = _budget_record(run, budget)
