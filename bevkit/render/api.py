@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from .cameras import OrthoCamera, PinholeCamera
-from .numba_backend import numba_blend, numba_project, numba_usable, require_numba
+from .numba_backend import numba_blend_visible, numba_project, numba_usable, require_numba
 from .projection import EPS2D, project_gaussians, quat_scale_to_covariance
 from .rasterize_torch import DEFAULT_PAIR_BUDGET, rasterize_sorted
 
@@ -179,12 +179,12 @@ def _project_torch(means, opacities, camera, width, height, *, covariances, quat
 def _render_one(
     means, opacities, features, camera, width, height, shape, background, project, blend
 ) -> RenderOutput:
-    """One view: ``project`` (torch, or numba's fused kernel), the depth sort, then ``blend``.
+    """One view: ``project`` (torch, or numba's fused kernel), then ``blend``, which sorts the visible
+    Gaussians front to back and blends them.
 
     ``shape`` holds ``covariances`` or ``quats`` and ``scales``; ``project`` is called with it and
     the projection settings already bound.
     """
-    C = features.shape[-1]
     means2d, conics, depths, visible, sigma_max = project(means, opacities, camera, width, height, **shape)
     absurd = int((visible & (sigma_max > _ABSURD_FOOTPRINT * max(width, height))).sum())
     if absurd:
@@ -193,29 +193,11 @@ def _render_one(
             f"{width}x{height} image; check the scales' units. Each costs up to H*W pairs.",
             stacklevel=4,  # the caller of rasterize_gaussians_batched (via _render_views_cpu)
         )
-    # Visible Gaussians front to back; index_select is the fast gather on CPU.
-    visible = torch.nonzero(visible).squeeze(1)
-    depth_all = depths.detach()
-    idx = torch.index_select(
-        visible, 0, torch.sort(torch.index_select(depth_all, 0, visible), stable=True)[1]
-    )
-    # Depth and alpha are two more channels (camera z, and ones); the blend reads row idx[k] of
-    # them for the k-th Gaussian front to back.
-    stacked = torch.cat([features, depths[:, None], torch.ones_like(depths)[:, None]], dim=1)
-    feats, depth_img, alpha_img = blend(
-        torch.index_select(means2d, 0, idx),
-        torch.index_select(conics, 0, idx),
-        torch.index_select(opacities, 0, idx),
-        stacked,
-        height,
-        width,
-        splits=(C, 1, 1),
-        rows=idx,
-    )
-    alpha = alpha_img[..., 0]
+    # The blend orders the visible Gaussians front to back itself (each backend its own way).
+    feats, depth, alpha = blend(means2d, conics, opacities, features, depths, visible, height, width)
     if background is not None:
         feats = feats + (1.0 - alpha)[..., None] * background
-    return RenderOutput(features=feats, depth=depth_img[..., 0], alpha=alpha)
+    return RenderOutput(features=feats, depth=depth, alpha=alpha)
 
 
 def rasterize_gaussians(
@@ -329,7 +311,7 @@ def rasterize_gaussians_batched(
         )
         return RenderOutput(features=feats, depth=depth, alpha=alpha)
     if chosen == "numba":
-        project, blend = numba_project, numba_blend
+        project, blend = numba_project, numba_blend_visible
     else:
         project, blend = _project_torch, functools.partial(_torch_blend, pair_budget=pair_budget)
     return _render_views_cpu(
@@ -348,12 +330,31 @@ def rasterize_gaussians_batched(
     )
 
 
-def _torch_blend(means2d, conics, opacities, features, height, width, *, splits, rows, pair_budget):
-    """:func:`rasterize_sorted` on ``features[rows]`` (the numba blend reads the rows in place)."""
-    sorted_features = torch.index_select(features, 0, rows)
-    return rasterize_sorted(
-        means2d, conics, opacities, sorted_features, height, width, splits=splits, pair_budget=pair_budget
+def _torch_blend(means2d, conics, opacities, features, depths, visible, height, width, *, pair_budget):
+    """``(features, depth, alpha)`` images of the ``visible`` Gaussians through :func:`rasterize_sorted`.
+
+    They are sorted front to back by a stable sort of their depths, and depth and alpha are two
+    more channels (camera z, and ones). The numba blend reads every input in place through the
+    same order and keeps depth and alpha apart
+    (:func:`~bevkit.render.rasterize_numba.numba_blend_visible`).
+    """
+    # Visible Gaussians front to back; index_select is the fast gather on CPU.
+    visible = torch.nonzero(visible).squeeze(1)
+    idx = torch.index_select(
+        visible, 0, torch.sort(torch.index_select(depths.detach(), 0, visible), stable=True)[1]
     )
+    stacked = torch.cat([features, depths[:, None], torch.ones_like(depths)[:, None]], dim=1)
+    feats, depth, alpha = rasterize_sorted(
+        torch.index_select(means2d, 0, idx),
+        torch.index_select(conics, 0, idx),
+        torch.index_select(opacities, 0, idx),
+        torch.index_select(stacked, 0, idx),
+        height,
+        width,
+        splits=(features.shape[1], 1, 1),
+        pair_budget=pair_budget,
+    )
+    return feats, depth[..., 0], alpha[..., 0]
 
 
 def _background_per_view(background, V: int, C: int, means: torch.Tensor) -> torch.Tensor | None:

@@ -15,7 +15,14 @@ import torch
 
 from .numba_runtime import KernelProbe
 
-__all__ = ["numba_available", "numba_blend", "numba_project", "numba_usable", "require_numba"]
+__all__ = [
+    "numba_available",
+    "numba_blend",
+    "numba_blend_visible",
+    "numba_project",
+    "numba_usable",
+    "require_numba",
+]
 
 
 def _probe_kernels(dtype: torch.dtype) -> None:
@@ -80,6 +87,13 @@ def require_numba(device: torch.device, dtype: torch.dtype, cpu_float: bool) -> 
 def numba_blend(*args, **kwargs):
     """:func:`bevkit.render.rasterize_numba.numba_blend`, imported on first use (numba loads slowly)."""
     from .rasterize_numba import numba_blend as blend
+
+    return blend(*args, **kwargs)
+
+
+def numba_blend_visible(*args, **kwargs):
+    """:func:`bevkit.render.rasterize_numba.numba_blend_visible`, imported on first use."""
+    from .rasterize_numba import numba_blend_visible as blend
 
     return blend(*args, **kwargs)
 

@@ -51,7 +51,7 @@ try:
 except ImportError:  # pragma: no cover - exercised through bevkit.render.api's fallback
     numba = None
 
-__all__ = ["TILE", "numba_blend", "NumbaBlend"]
+__all__ = ["TILE", "numba_blend", "numba_blend_visible", "NumbaBlend"]
 
 # gsplat's tile size. Measured against 8 on the 40k BEV scene (kernels alone, 2 threads, four
 # alternating pairs): the backward 60-84 ms against 85-93 ms, the forward about the same; a
@@ -97,15 +97,19 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         return i0, i1, j0, j1
 
     @njit(cache=True)
-    def pack_kernel(means2d, conics, opac):
-        """``[M, 7]`` float64 ``(mx, my, a, b, c, level, opacity)``: what a tile reads of each Gaussian."""
-        M = means2d.shape[0]
-        packed = np.empty((M, 7), np.float64)
-        for g in range(M):
-            packed[g, 0], packed[g, 1] = means2d[g, 0], means2d[g, 1]
-            packed[g, 2], packed[g, 3], packed[g, 4] = conics[g, 0], conics[g, 1], conics[g, 2]
-            packed[g, 5] = level_kernel(opac[g])
-            packed[g, 6] = opac[g]
+    def pack_kernel(means2d, conics, opac, geo_rows):
+        """``[M, 8]`` float64 ``(mx, my, a, b, c, level, opacity, exp(-a))`` of the Gaussians
+        ``geo_rows``, front to back: what a tile reads of each (``exp(-a)`` steps the exponential
+        along a pixel row, see :func:`span_exp_kernel`)."""
+        M = geo_rows.shape[0]
+        packed = np.empty((M, 8), np.float64)
+        for k in range(M):
+            g = geo_rows[k]
+            packed[k, 0], packed[k, 1] = means2d[g, 0], means2d[g, 1]
+            packed[k, 2], packed[k, 3], packed[k, 4] = conics[g, 0], conics[g, 1], conics[g, 2]
+            packed[k, 5] = level_kernel(opac[g])
+            packed[k, 6] = opac[g]
+            packed[k, 7] = math.exp(-conics[g, 0])
         return packed
 
     @njit(cache=True)
@@ -161,6 +165,20 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         return 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy, dx, dy
 
     @njit(cache=True)
+    def span_exp_kernel(mx, my, a, b, c, px, py):
+        """``exp(-sigma)`` at the pixel centre ``(px, py)`` and ``exp(-d)``, ``d`` the step of
+        ``sigma`` to the next pixel of the row.
+
+        Along a pixel row ``sigma`` is a quadratic in the column: ``d = a (0.5 - dx) - b dy``, and
+        ``d`` grows by ``a`` per pixel. So a span needs two exponentials, not one per pixel: the
+        next pixel's ``exp(-sigma)`` is this one's times ``exp(-d)``, and ``exp(-d)`` is then
+        multiplied by ``exp(-a)``. The forward and the backward both step this way, so they take
+        the same 1/255 decisions; in float64 the stepping drifts by under 1e-14 over a tile row.
+        """
+        sig, dx, dy = sigma_kernel(mx, my, a, b, c, px, py)
+        return math.exp(-sig), math.exp(b * dy - a * (0.5 - dx))
+
+    @njit(cache=True)
     def row_span_kernel(mx, my, a, b, det, level, inv_a, y, x0, cols):
         """The tile columns ``(j0, j1)`` (inclusive; empty if j0 > j1) where the padded ellipse
         ``0.5 a dx^2 + b dx dy + 0.5 c dy^2 <= level`` holds on the pixel row whose centre is ``y``."""
@@ -180,9 +198,9 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
 
     @njit(cache=True)
     def gaussian_in_tile_kernel(packed, g, y0, rows):
-        """Packed Gaussian ``g``'s ``(mx, my, a, b, c, level, o)``, ``det``, ``1 / a`` and the tile
-        rows ``(r0, r1)`` its padded ellipse reaches (none, ``r0 > r1``, if it never reaches 1/255)."""
-        mx, my, a, b, c, level, o = (
+        """Packed Gaussian ``g``'s ``(mx, my, a, b, c, level, o, exp(-a))``, ``det``, ``1 / a`` and the
+        tile rows ``(r0, r1)`` its padded ellipse reaches (none, ``r0 > r1``, if it never reaches 1/255)."""
+        mx, my, a, b, c, level, o, ratio = (
             packed[g, 0],
             packed[g, 1],
             packed[g, 2],
@@ -190,18 +208,25 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
             packed[g, 4],
             packed[g, 5],
             packed[g, 6],
+            packed[g, 7],
         )
         det = max(a * c - b * b, 1e-300)
         inv_a = 1.0 / a
         if level < 0.0:
-            return mx, my, a, b, c, level, o, det, inv_a, 0, -1
+            return mx, my, a, b, c, level, o, ratio, det, inv_a, 0, -1
         r0, r1 = row_range_kernel(my, a, det, level, y0, rows)
-        return mx, my, a, b, c, level, o, det, inv_a, r0, r1
+        return mx, my, a, b, c, level, o, ratio, det, inv_a, r0, r1
 
     @njit(cache=True, fastmath=_VECTOR_MATH)
-    def forward_tile_kernel(t, packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, scratch):
-        """Blend tile ``t``: its Gaussians front to back, each over the tile pixels its ellipse covers."""
-        acc, trans, done, walked, row_live = scratch
+    def forward_tile_kernel(t, packed, table, offsets, ids, images, t_final, n_walked, scratch):
+        """Blend tile ``t``: its Gaussians front to back, each over the tile pixels its ellipse covers.
+
+        ``table`` is ``(feats [N, C], depths [N], rows [M])`` and ``images`` is ``(out [H, W, C],
+        out_depth [H, W], out_alpha [H, W])`` (see :func:`forward_kernel`).
+        """
+        feats, depths, feature_rows = table
+        out, out_depth, out_alpha = images
+        acc, acc_depth, trans, done, walked, row_live = scratch
         height, width = t_final.shape
         C = feats.shape[1]
         cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype: the channel loops stay SIMD
@@ -209,6 +234,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         rows, cols = min(height - y0, TILE), min(width - x0, TILE)
         start, stop = offsets[t], offsets[t + 1]
         acc[:] = 0.0
+        acc_depth[:] = 0.0
         trans[:] = 1.0
         done[:] = False
         walked[:] = 0
@@ -217,19 +243,27 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         live = rows * cols
         for k in range(start, stop):
             g = ids[k]
-            mx, my, a, b, c, level, o, det, inv_a, r0, r1 = gaussian_in_tile_kernel(packed, g, y0, rows)
+            mx, my, a, b, c, level, o, ratio, det, inv_a, r0, r1 = gaussian_in_tile_kernel(
+                packed, g, y0, rows
+            )
             row = feature_rows[g]
+            z = depths[row]
             for r in range(r0, r1 + 1):
                 if row_live[r] == 0:
                     continue
                 py = y0 + r + 0.5
                 j0, j1 = row_span_kernel(mx, my, a, b, det, level, inv_a, py, x0, cols)
+                if j0 > j1:
+                    continue
+                vis, step = span_exp_kernel(mx, my, a, b, c, x0 + j0 + 0.5, py)
                 for jj in range(j0, j1 + 1):
                     pix = r * TILE + jj
+                    raw = o * vis
+                    vis *= step
+                    step *= ratio
                     if done[pix]:
                         continue
-                    sig, _, _ = sigma_kernel(mx, my, a, b, c, x0 + jj + 0.5, py)
-                    alpha = min(_ALPHA_MAX, o * math.exp(-sig))
+                    alpha = min(_ALPHA_MAX, raw)
                     if alpha < _ALPHA_MIN:
                         continue
                     T = trans[pix]
@@ -243,6 +277,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                     w = cast[0]
                     for ch in range(C):  # 2D indexing: a row view would count references
                         acc[pix, ch] += w * feats[row, ch]
+                    acc_depth[pix] += alpha * T * z
                     trans[pix] = next_t
                     walked[pix] = k - start + 1  # within the tile's list
             if live == 0:
@@ -250,43 +285,80 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         for r in range(rows):
             for jj in range(cols):
                 pix = r * TILE + jj
-                t_final[y0 + r, x0 + jj] = trans[pix]
-                n_walked[y0 + r, x0 + jj] = walked[pix]
+                i, j = y0 + r, x0 + jj
+                t_final[i, j] = trans[pix]
+                n_walked[i, j] = walked[pix]
+                out_depth[i, j] = acc_depth[pix]
+                out_alpha[i, j] = 1.0 - trans[pix]
                 for ch in range(C):
-                    out[y0 + r, x0 + jj, ch] = acc[pix, ch]
+                    out[i, j, ch] = acc[pix, ch]
 
     @njit(parallel=True, cache=True)
-    def forward_kernel(packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, workers):
-        """Tiles dealt round-robin to ``workers``, each with its own scratch (allocated once)."""
+    def forward_kernel(packed, table, offsets, ids, images, t_final, n_walked, workers):
+        """Tiles dealt round-robin to ``workers``, each with its own scratch (allocated once).
+
+        ``table = (feats [N, C], depths [N], rows [M])``: sorted Gaussian ``g`` blends row
+        ``rows[g]`` of the features and of the depths. ``images = (out [H, W, C], out_depth [H, W],
+        out_alpha [H, W])``: the blended features, the blended depth (``sum w z``) and ``1 - T``.
+        """
         n_tiles = offsets.shape[0] - 1
+        feats = table[0]
         C = feats.shape[1]
         for w in prange(workers):
-            # the pixels' sums, T, stop flags and walks, and each row's live pixels
+            # the pixels' feature and depth sums, T, stop flags and walks, and each row's live pixels
             scratch = (
                 np.empty((TILE * TILE, C), feats.dtype),
+                np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.bool_),
                 np.empty(TILE * TILE, np.int64),
                 np.empty(TILE, np.int64),
             )
             for t in range(w, n_tiles, workers):
-                forward_tile_kernel(
-                    t, packed, feats, feature_rows, offsets, ids, out, t_final, n_walked, scratch
-                )
+                forward_tile_kernel(t, packed, table, offsets, ids, images, t_final, n_walked, scratch)
 
     @njit(cache=True, fastmath=_VECTOR_MATH)
-    def backward_tile_kernel(
-        t, packed, feats, feature_rows, offsets, ids, t_final, n_walked, grad_out, grads, scratch
-    ):
+    def span_dots_kernel(feats, row, grad_out, i, j0, j1, dots, offset):
+        """``dots[jj - offset] = feats[row] . grad_out[i, jj]`` for the columns ``jj`` in ``[j0, j1]``.
+
+        Four pixels share one pass over the channels, so their four reductions run side by side;
+        computed inside the backward's per-pixel loop, each reduction waited on the scalar work
+        around it (measured: the backward of the 40k BEV scene 14-16 % faster this way).
+        """
+        zero = feats[row, 0] - feats[row, 0]  # zero in the features' dtype
+        j = j0
+        while j + 3 <= j1:
+            s0 = s1 = s2 = s3 = zero
+            for ch in range(feats.shape[1]):
+                f = feats[row, ch]
+                s0 += f * grad_out[i, j, ch]
+                s1 += f * grad_out[i, j + 1, ch]
+                s2 += f * grad_out[i, j + 2, ch]
+                s3 += f * grad_out[i, j + 3, ch]
+            k = j - offset
+            dots[k], dots[k + 1], dots[k + 2], dots[k + 3] = s0, s1, s2, s3
+            j += 4
+        while j <= j1:
+            s0 = zero
+            for ch in range(feats.shape[1]):
+                s0 += feats[row, ch] * grad_out[i, j, ch]
+            dots[j - offset] = s0
+            j += 1
+
+    @njit(cache=True, fastmath=_VECTOR_MATH)
+    def backward_tile_kernel(t, packed, table, offsets, ids, t_final, n_walked, grad_images, grads, scratch):
         """Tile ``t``'s Gaussians back to front from the furthest pixel's stop (gsplat's backward).
 
         Each pixel recovers ``T`` in front of a Gaussian by dividing by ``1 - alpha``, starting
         from its stored final value, and keeps one running sum of what lies behind. A Gaussian's
         gradients over the tile's pixels gather in scalars and one channel row, and go to the
-        worker's buffers once.
+        worker's buffers once. The depth is one more channel with value ``z``, the alpha one
+        with value 1 (``1 - T = sum w``), and neither has a row in ``feats``.
         """
-        trans, behind, limit, row_limit, v_feat = scratch
-        g_geo, g_feats = grads
+        feats, depths, feature_rows = table
+        grad_out, grad_depth, grad_alpha = grad_images
+        trans, behind, limit, row_limit, v_feat, dots = scratch
+        g_geo, g_feats, g_depths = grads
         height, width = t_final.shape
         C = feats.shape[1]
         cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype (see the forward)
@@ -306,27 +378,36 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 furthest = max(furthest, limit[pix])
         for n in range(furthest - 1, -1, -1):
             g = ids[start + n]
-            mx, my, a, b, c, level, o, det, inv_a, r0, r1 = gaussian_in_tile_kernel(packed, g, y0, rows)
+            mx, my, a, b, c, level, o, ratio, det, inv_a, r0, r1 = gaussian_in_tile_kernel(
+                packed, g, y0, rows
+            )
             row = feature_rows[g]
+            z = depths[row]
             touched = False
-            v_mx = v_my = v_a = v_b = v_c = v_o = 0.0
+            v_mx = v_my = v_a = v_b = v_c = v_o = v_z = 0.0
             for r in range(r0, r1 + 1):
                 if n >= row_limit[r]:
                     continue
                 py = y0 + r + 0.5
                 i = y0 + r
                 j0, j1 = row_span_kernel(mx, my, a, b, det, level, inv_a, py, x0, cols)
+                if j0 > j1:
+                    continue
+                vis_next, step = span_exp_kernel(mx, my, a, b, c, x0 + j0 + 0.5, py)
+                dy = my - py
+                span_dots_kernel(feats, row, grad_out, i, x0 + j0, x0 + j1, dots, x0)
                 for jj in range(j0, j1 + 1):
                     pix = r * TILE + jj
+                    vis = vis_next
+                    vis_next *= step
+                    step *= ratio
                     if n >= limit[pix]:
                         continue
-                    j = x0 + jj
-                    sig, dx, dy = sigma_kernel(mx, my, a, b, c, j + 0.5, py)
-                    vis = math.exp(-sig)
                     raw = o * vis
                     alpha = min(_ALPHA_MAX, raw)
                     if alpha < _ALPHA_MIN:
                         continue
+                    j = x0 + jj
                     ra = 1.0 / (1.0 - alpha)
                     T = trans[pix] * ra  # the transmittance in front of this Gaussian
                     trans[pix] = T
@@ -335,16 +416,19 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                     if not touched:
                         touched = True
                         v_feat[:] = 0.0
-                    f_dot_g = w - w  # zero in the features' dtype
+                    f_dot_g = dots[jj]
                     for ch in range(C):  # 2D indexing: row views would count references
-                        f_dot_g += feats[row, ch] * grad_out[i, j, ch]
                         v_feat[ch] += w * grad_out[i, j, ch]
+                    g_z = grad_depth[i, j]
+                    f_dot_g_all = f_dot_g + z * g_z + grad_alpha[i, j]
+                    v_z += alpha * T * g_z
                     # dL/dalpha = T (f . G) - (sum behind of w (f . G)) / (1 - alpha); the
                     # one scalar of the Gaussians behind (gsplat keeps their colour sum instead)
                     rest = behind[pix]
-                    v_alpha = T * f_dot_g - rest * ra
-                    behind[pix] = rest + alpha * T * f_dot_g
+                    v_alpha = T * f_dot_g_all - rest * ra
+                    behind[pix] = rest + alpha * T * f_dot_g_all
                     if raw <= _ALPHA_MAX:  # gsplat: no gradient through the clamp
+                        dx = mx - (j + 0.5)
                         v_sigma = -raw * v_alpha
                         v_mx += v_sigma * (a * dx + b * dy)
                         v_my += v_sigma * (b * dx + c * dy)
@@ -355,6 +439,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
             if touched:
                 for ch in range(C):
                     g_feats[row, ch] += v_feat[ch]
+                g_depths[row] += v_z
                 g_geo[g, 0] += v_mx
                 g_geo[g, 1] += v_my
                 g_geo[g, 2] += v_a
@@ -364,24 +449,27 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
 
     @njit(parallel=True, cache=True)
     def backward_kernel(
-        packed, feats, feature_rows, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats
+        packed, table, offsets, ids, t_final, n_walked, grad_images, g_geo, g_feats, g_depths
     ):
-        """Tiles round-robin over the workers, each adding into its own ``g_geo[w]``, ``g_feats[w]``."""
+        """Tiles round-robin over the workers, each adding into its own ``g_geo[w]``, ``g_feats[w]``
+        and ``g_depths[w]``; ``grad_images`` are the gradients of :func:`forward_kernel`'s images."""
         n_tiles = offsets.shape[0] - 1
-        workers, C = g_feats.shape[0], feats.shape[1]
+        workers, C = g_feats.shape[0], table[0].shape[1]
         for w in prange(workers):
-            # the pixels' T, sums behind and stops, each row's furthest stop, a Gaussian's feature gradient
+            # the pixels' T, sums behind and stops, each row's furthest stop, a Gaussian's feature
+            # gradient, and the f . G of a span's pixels
             scratch = (
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.int64),
                 np.empty(TILE, np.int64),
                 np.empty(C, g_feats.dtype),
+                np.empty(TILE, g_feats.dtype),
             )
-            grads = (g_geo[w], g_feats[w])
+            grads = (g_geo[w], g_feats[w], g_depths[w])
             for t in range(w, n_tiles, workers):  # round-robin: neighbouring tiles cost alike
                 backward_tile_kernel(
-                    t, packed, feats, feature_rows, offsets, ids, t_final, n_walked, grad_out, grads, scratch
+                    t, packed, table, offsets, ids, t_final, n_walked, grad_images, grads, scratch
                 )
 
     @njit(parallel=True, cache=True)
@@ -401,48 +489,85 @@ def _compiled():
 
 
 class NumbaBlend(torch.autograd.Function):
-    """``image [H, W, C] = sum over front-to-back pairs of alpha T features`` (see the module doc)."""
+    """``(image [H, W, C], depth [H, W], alpha [H, W])``: ``sum alpha T`` of the features and of the
+    depths over the front-to-back pairs, and ``1 - T`` (see the module doc).
+
+    The ``k``-th Gaussian front to back is row ``geo_rows[k]`` of ``means2d``, ``conics`` and
+    ``opac`` (distinct rows) and row ``feature_rows[k]`` of ``features`` and ``depths``: the
+    kernels read every input in place, so no sorted copy is made, and every gradient lands in
+    the rows it came from.
+    """
 
     @staticmethod
-    def forward(ctx, means2d, conics, opac, features, rows, height, width, splits):
+    def forward(ctx, means2d, conics, opac, features, depths, geo_rows, feature_rows, height, width):
         pack, bin_tiles, forward, *_ = _compiled()
-        f, rows = as_numpy(features), as_numpy(rows)
-        packed = pack(as_numpy(means2d), as_numpy(conics), as_numpy(opac))
+        table = (as_numpy(features), as_numpy(depths), as_numpy(feature_rows))
+        geo = (as_numpy(means2d), as_numpy(conics), as_numpy(opac))
+        packed = pack(*geo, as_numpy(geo_rows))
         offsets, ids = bin_tiles(packed, height, width)
-        out = prefaulted((height, width, f.shape[1]), f.dtype)
+        dtype = table[0].dtype
+        images = (
+            prefaulted((height, width, table[0].shape[1]), dtype),
+            prefaulted((height, width), dtype),
+            prefaulted((height, width), dtype),
+        )
         t_final = prefaulted((height, width), np.float64)
         n_walked = prefaulted((height, width), np.int64)
         with kernel_call():
-            forward(packed, f, rows, offsets, ids, out, t_final, n_walked, workers())
-        ctx.save_for_backward(features)
-        ctx.binned = (packed, rows, offsets, ids, t_final, n_walked)
-        ctx.splits = splits
-        image = torch.from_numpy(out)
-        return tuple(p.contiguous() for p in torch.split(image, list(splits), dim=-1))
+            forward(packed, table, offsets, ids, images, t_final, n_walked, workers())
+        ctx.binned = (packed, table, offsets, ids, t_final, n_walked)
+        ctx.geo_rows, ctx.n_geo, ctx.dtype = geo_rows, means2d.shape[0], features.dtype
+        return tuple(torch.from_numpy(image) for image in images)
 
     @staticmethod
     def backward(ctx, *grad_images):
         *_, backward, sum_workers = _compiled()
-        (features,) = ctx.saved_tensors
-        packed, rows, offsets, ids, t_final, n_walked = ctx.binned
-        height, width = t_final.shape
-        grads = [
-            torch.zeros(height, width, c, dtype=features.dtype) if g is None else g
-            for g, c in zip(grad_images, ctx.splits, strict=True)
-        ]
-        grad_out = as_numpy(torch.cat(grads, dim=-1))
-        f = as_numpy(features)
+        packed, table, offsets, ids, t_final, n_walked = ctx.binned
+        feats = table[0]
+        shapes = ((*t_final.shape, feats.shape[1]), t_final.shape, t_final.shape)
+        grads = tuple(
+            np.zeros(shape, feats.dtype) if g is None else as_numpy(g)
+            for g, shape in zip(grad_images, shapes, strict=True)
+        )
         n_workers = workers()
-        # Per worker: means2d (2), conics (3), opacity in float64, and the features' gradient.
+        # Per worker: means2d (2), conics (3), opacity in float64; the features' and depths' gradients.
         g_geo = prefaulted((n_workers, packed.shape[0], 6), np.float64)
-        g_feats = prefaulted((n_workers, *f.shape), f.dtype)
+        g_feats = prefaulted((n_workers, *feats.shape), feats.dtype)
+        g_depths = prefaulted((n_workers, feats.shape[0]), np.float64)
         with kernel_call():
-            backward(packed, f, rows, offsets, ids, t_final, n_walked, grad_out, g_geo, g_feats)
+            backward(packed, table, offsets, ids, t_final, n_walked, grads, g_geo, g_feats, g_depths)
             sum_workers(g_geo)
             sum_workers(g_feats)
-        g_geo = torch.from_numpy(g_geo[0]).to(features.dtype)
+            sum_workers(g_depths[..., None])
+        v_geo = torch.zeros(ctx.n_geo, 6, dtype=ctx.dtype)
+        v_geo[ctx.geo_rows] = torch.from_numpy(g_geo[0]).to(ctx.dtype)  # rows are distinct
+        g_depths = torch.from_numpy(g_depths[0]).to(ctx.dtype)
         g_feats = torch.from_numpy(g_feats[0])
-        return g_geo[:, 0:2], g_geo[:, 2:5], g_geo[:, 5], g_feats, None, None, None, None
+        return v_geo[:, 0:2], v_geo[:, 2:5], v_geo[:, 5], g_feats, g_depths, None, None, None, None
+
+
+def numba_blend_visible(means2d, conics, opacities, features, depths, visible, height, width):
+    """The renderer's blend on the compiled kernels (CPU): the ``visible`` Gaussians nearest first.
+
+    Args:
+        means2d: ``[N, 2]`` pixel ``(u, v)``.
+        conics: ``[N, 3]`` ``(a, b, c)``, inverse 2D covariances (positive definite where visible).
+        opacities: ``[N]`` in ``[0, 1]``.
+        features: ``[N, C]`` float32 or float64.
+        depths: ``[N]`` camera z, the sort key and the depth image's channel.
+        visible: ``[N]`` bool, the Gaussians to blend (finite depths above the near plane).
+
+    Returns:
+        ``(features [H, W, C], depth [H, W], alpha [H, W])``: ``sum w f``, ``sum w z`` and
+        ``1 - T`` with ``w = alpha T``, differentiable in the five float tensors; the order is
+        :func:`bevkit.render.order_numba.front_to_back`, the torch backend's.
+    """
+    from .order_numba import front_to_back
+
+    dtype = features.dtype
+    order = front_to_back(depths.detach(), visible)
+    geo = (means2d.to(dtype), conics.to(dtype), opacities.to(dtype))
+    return NumbaBlend.apply(*geo, features, depths.to(dtype), order, order, int(height), int(width))
 
 
 def numba_blend(means2d, conics, opacities, features, height, width, splits=None, rows=None):
@@ -454,33 +579,26 @@ def numba_blend(means2d, conics, opacities, features, height, width, splits=None
         opacities: ``[M]`` in ``[1/255, 1]``.
         features: ``[M, C]`` float32 or float64, or ``[N, C]`` with ``rows``.
         splits: optional channel counts summing to ``C``.
-        rows: optional ``[M]`` int64, the row of ``features`` of each Gaussian: the kernels
-            read the features in place instead of a sorted copy (and its gradient's scatter,
-            about 11 ms of a 40k BEV step).
+        rows: optional ``[M]`` int64, the row of ``features`` of each Gaussian (read in place).
 
     Returns:
         ``[H, W, C]`` (or the tuple of splits), differentiable in all four inputs.
     """
-    C = features.shape[1]
+    C, M, dtype = features.shape[1], means2d.shape[0], features.dtype
     split_list = (C,) if splits is None else tuple(int(c) for c in splits)
     if sum(split_list) != C:
         raise ValueError(f"splits {split_list} must sum to the {C} feature channels")
-    dtype = features.dtype
-    M = means2d.shape[0]
     if rows is None:
         if features.shape[0] != M:
             raise ValueError(f"features has {features.shape[0]} rows for {M} Gaussians; pass rows")
         rows = torch.arange(M)
     elif rows.shape != (M,) or (M and not 0 <= int(rows.min()) <= int(rows.max()) < features.shape[0]):
         raise ValueError(f"rows must be [{M}] indices into the {features.shape[0]} feature rows")
-    parts = NumbaBlend.apply(
-        means2d.to(dtype),
-        conics.to(dtype),
-        opacities.to(dtype),
-        features,
-        rows.to(torch.int64),
-        int(height),
-        int(width),
-        split_list,
+    geo = (means2d.to(dtype), conics.to(dtype), opacities.to(dtype))
+    no_depths = features.new_zeros(features.shape[0])  # no depth channel here: a constant
+    image, _, _ = NumbaBlend.apply(
+        *geo, features, no_depths, torch.arange(M), rows.to(torch.int64), int(height), int(width)
     )
-    return parts[0] if splits is None else parts
+    if splits is None:
+        return image
+    return tuple(p.contiguous() for p in torch.split(image, list(split_list), dim=-1))

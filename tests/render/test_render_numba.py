@@ -10,8 +10,10 @@ import torch
 
 import bevkit.render.numba_backend as numba_backend
 from bevkit.render import rasterize_sorted, select_backend
+from bevkit.render.api import _torch_blend
 from bevkit.render.numba_runtime import _choose_threading_layer
-from bevkit.render.rasterize_numba import TILE, numba_blend
+from bevkit.render.order_numba import front_to_back
+from bevkit.render.rasterize_numba import TILE, numba_blend, numba_blend_visible
 
 DT = torch.float64
 
@@ -66,6 +68,53 @@ def test_features_read_through_rows_equal_a_sorted_copy_and_their_gradient_lands
         numba_blend(means2d, conics, opac, table, 20, 20, rows=rows + 55)
     with pytest.raises(ValueError, match="pass rows"):
         numba_blend(means2d, conics, opac, table, 20, 20)
+
+
+@pytest.mark.parametrize("spread", [1.0, 60.0])
+def test_the_renderers_blend_equals_the_torch_blend_with_depth_and_alpha_kept_apart(spread):
+    """The renderer's blend, against the torch blend: the visible Gaussians sorted front to back by
+    their depths (ties among them), every input read in place through that order, depth
+    ``sum w z`` and alpha ``1 - T`` as their own images, where the torch blend stacks them as two
+    more channels. ``spread`` 60 gives footprints wider than a tile, so the exponential is
+    stepped along whole 16-pixel tile rows."""
+    means2d, conics, opac, _ = _scene_2d(90, seed=11, size=40, opacity=(0.2, 0.9), spread=spread)
+    g = torch.Generator().manual_seed(12)
+    feats = torch.randn(90, 5, generator=g, dtype=DT)
+    depths = torch.randint(1, 30, (90,), generator=g).to(DT)  # ties: torch's stable order must hold
+    visible = torch.rand(90, generator=g) < 0.8
+    ins = [t.clone().requires_grad_() for t in (means2d, conics, opac, feats, depths)]
+    ref = [t.clone().requires_grad_() for t in (means2d, conics, opac, feats, depths)]
+    got = numba_blend_visible(*ins, visible, 37, 40)
+    want = _torch_blend(*ref, visible, 37, 40, pair_budget=2**22)
+    loss_weights = [torch.randn(x.shape, generator=g, dtype=DT) for x in want]
+    for out in (got, want):
+        sum((x * w).sum() for x, w in zip(out, loss_weights, strict=True)).backward()
+    for name, a, b in zip(("features", "depth", "alpha"), got, want, strict=True):
+        assert a.shape == b.shape, name
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10, msg=name)
+    assert got[2].max() > 0.5 and got[1].max() > 1.0  # the scene covers pixels, at depth
+    names = ("means2d", "conics", "opacities", "features", "depths")
+    for name, a, b in zip(names, ins, ref, strict=True):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10, msg=name)
+        assert a.grad[~visible].abs().max() == 0, f"{name}: a hidden Gaussian got a gradient"
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_front_to_back_is_torchs_stable_sort_of_the_visible_depths(dtype):
+    g = torch.Generator().manual_seed(3)
+    depths = torch.cat([
+        torch.rand(5000, generator=g) * 60.0,  # spread over many exponents
+        torch.randint(1, 8, (3000,), generator=g).float(),  # many ties
+        torch.tensor([1e-3, 1e9, 2.0**-20, 7.0]),
+    ]).to(dtype)  # fmt: skip
+    depths = depths[torch.randperm(depths.shape[0], generator=g)]
+    visible = torch.rand(depths.shape[0], generator=g) < 0.7
+    shown = torch.nonzero(visible).squeeze(1)
+    want = shown[torch.sort(depths[shown], stable=True)[1]]
+    assert torch.equal(front_to_back(depths, visible), want)
+    signed = depths - 30.0  # negative keys order below positive ones, as floats do
+    assert torch.equal(front_to_back(signed, visible), shown[torch.sort(signed[shown], stable=True)[1]])
+    assert front_to_back(depths, torch.zeros_like(visible)).shape == (0,)
 
 
 def test_long_tile_lists_stop_late_or_never():
