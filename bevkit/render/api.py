@@ -14,6 +14,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .cameras import OrthoCamera, PinholeCamera
@@ -186,7 +187,10 @@ def _render_one(
     the projection settings already bound.
     """
     means2d, conics, depths, visible, sigma_max = project(means, opacities, camera, width, height, **shape)
-    absurd = int((visible & (sigma_max > _ABSURD_FOOTPRINT * max(width, height))).sum())
+    # NumPy, not torch: a parallel torch op here leaves a spinning OpenMP thread beside the
+    # compiled kernels that follow (docs/rasteriser.md, "What bounds it").
+    too_wide = sigma_max.detach().cpu().numpy() > _ABSURD_FOOTPRINT * max(width, height)
+    absurd = int(np.count_nonzero(visible.cpu().numpy() & too_wide))
     if absurd:
         warnings.warn(
             f"{absurd} Gaussians have a 2D standard deviation over {_ABSURD_FOOTPRINT:g}x the "
@@ -413,10 +417,12 @@ def _render_views_cpu(
                 blend,
             )
         )
+    # One view is a view of its render (a stack would copy the [H, W, C] image, and its gradient).
+    join = (lambda ts: ts[0].unsqueeze(0)) if len(renders) == 1 else torch.stack
     return RenderOutput(
-        features=torch.stack([r.features for r in renders]),
-        depth=torch.stack([r.depth for r in renders]),
-        alpha=torch.stack([r.alpha for r in renders]),
+        features=join([r.features for r in renders]),
+        depth=join([r.depth for r in renders]),
+        alpha=join([r.alpha for r in renders]),
     )
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from .cameras import OrthoCamera, PinholeCamera
-from .numba_runtime import as_numpy, kernel_call
+from .numba_runtime import as_numpy, kernel_call, prefaulted
 from .projection import ALPHA_MIN, RADIUS_SIGMAS
 
 try:
@@ -382,8 +382,9 @@ class NumbaProjection(torch.autograd.Function):
             if from_quats
             else (a, np.empty((0, 4), m.dtype), np.empty((0, 3), m.dtype))
         )
-        means2d, conics = np.empty((N, 2), m.dtype), np.empty((N, 3), m.dtype)
-        depths, visible, smax = np.empty(N, m.dtype), np.empty(N, np.bool_), np.empty(N, np.float64)
+        # Filled here, not first touched by the kernel's threads at once (see ``prefaulted``).
+        means2d, conics = prefaulted((N, 2), m.dtype), prefaulted((N, 3), m.dtype)
+        depths, visible, smax = prefaulted(N, m.dtype), prefaulted(N, np.bool_), prefaulted(N, np.float64)
         with kernel_call():
             project_forward_kernel(
                 m, covs, quats, scales, as_numpy(opacities), from_quats, rot, trans, cam, pinhole,
@@ -409,11 +410,11 @@ class NumbaProjection(torch.autograd.Function):
         def grad(t, shape):
             return np.zeros(shape, m.dtype) if t is None else as_numpy(t.to(ctx.dtype))
 
-        v_means = np.empty((N, 3), m.dtype)
+        v_means = prefaulted((N, 3), m.dtype)
         v_covs, v_quats, v_scales = (
-            np.empty(covs.shape, m.dtype),
-            np.empty(quats.shape, m.dtype),
-            np.empty(scales.shape, m.dtype),
+            prefaulted(covs.shape, m.dtype),
+            prefaulted(quats.shape, m.dtype),
+            prefaulted(scales.shape, m.dtype),
         )
         with kernel_call():
             project_backward_kernel(

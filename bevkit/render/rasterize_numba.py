@@ -6,24 +6,31 @@ exp(-sigma))``, pairs below 1/255 skipped, a pixel stops before the Gaussian tha
 ``T`` to ``1e-4`` or below, no gradient through the 0.999 clamp), structured like gsplat's
 CUDA kernels rather than like the torch backend's sparse products:
 
-1. **Tile binning.** Each Gaussian's 2D parameters, padded ``alpha >= 1/255`` level and
-   opacity are packed into one float64 row; its padded ellipse gives a box of ``TILE x TILE``
-   tiles; a count, a prefix sum and a fill list every tile's Gaussians. The input is already
-   front to back, and the fill keeps that order, so no per-tile sort is needed (gsplat sorts
-   by ``(tile, depth)`` keys because its input is not sorted).
+1. **Tile binning.** Each Gaussian's 2D parameters, padded ``alpha >= 1/255`` level, opacity
+   and ``exp(-a)`` are packed into one float64 row; its padded ellipse gives a box of
+   ``TILE x TILE`` tiles; a count, a prefix sum and a fill list every tile's Gaussians. The
+   input order is front to back, and the fill keeps it, so no per-tile sort is needed (gsplat
+   sorts by ``(tile, depth)`` keys because its input is not sorted).
 2. **Forward**, parallel over tiles: a tile takes its Gaussians front to back, and cuts each
    one's padded ellipse into one exact column span per tile row; the pixels of the spans that
-   have not stopped blend it (float64 transmittance, early stop). So a pixel evaluates only the
-   Gaussians that can reach it (in the 40k BEV scene about 56 of a tile's ~500), in the order gsplat's
-   per-pixel loop does, while the Gaussian's parameters and feature row stay in registers and
-   L1 over its pixels. Rows whose pixels all stopped are skipped; the tile ends when every pixel
-   stopped. A pixel keeps its final ``T`` and how far along the tile's list it blended.
+   have not stopped blend it (float64 transmittance, early stop), with ``exp(-sigma)`` stepped
+   along the span (:func:`span_exp_kernel`). So a pixel evaluates only the Gaussians that can
+   reach it (in the 40k BEV scene about 56 of a tile's ~500), in the order gsplat's per-pixel
+   loop does, while the Gaussian's parameters and feature row stay in registers and L1 over its
+   pixels. Rows whose pixels all stopped are skipped; the tile ends when every pixel stopped. A
+   pixel keeps its final ``T`` and how far along the tile's list it blended. The depth image
+   (``sum w z``) and the alpha image (``1 - T``) are kept apart from the features.
 3. **Backward**, parallel over tiles: the same spans, the tile's Gaussians back to front from
-   the furthest stop; each pixel recovers ``T`` in front of a Gaussian by dividing its stored
-   final value by ``1 - alpha``, as gsplat does, and keeps one running sum of what lies behind.
-   No per-pair tensor is ever built. A Gaussian's gradients over the tile gather in scalars and
-   one channel row and go once to its worker's buffers (tiles are dealt round-robin to
-   ``workers`` workers, so the sum is deterministic), which are summed in place at the end.
+   the furthest pixel's stop; each pixel recovers ``T`` in front of a Gaussian by dividing its
+   stored final value by ``1 - alpha``, as gsplat does, and keeps one running sum of what lies
+   behind. No per-pair tensor is ever built. A Gaussian's gradients over the tile gather in
+   scalars and one channel row and go once to its worker's buffers (tiles are dealt
+   round-robin to ``workers`` workers, so the sum is deterministic), which are summed in place
+   at the end.
+
+Every input is read in place through the front-to-back order (:class:`NumbaBlend`), so the
+renderer hands over the projection's outputs and the feature table unsorted, and every gradient
+lands in the rows it came from.
 
 The hot loops index 2D arrays (``feats[g, ch]``) rather than taking row views, whose
 reference counting is an atomic shared by the threads, and every large buffer is filled
