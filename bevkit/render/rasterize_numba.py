@@ -186,6 +186,14 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         return math.exp(-sig), math.exp(b * dy - a * (0.5 - dx))
 
     @njit(cache=True)
+    def next_pixel_kernel(vis, step, ratio):
+        """``exp(-sigma)`` and its step at the next pixel of the row (see :func:`span_exp_kernel`).
+
+        Compiled without fast-math, like the rest of the per-pixel arithmetic of ``sigma``, so the
+        compiler cannot regroup the products differently in the forward and the backward."""
+        return vis * step, step * ratio
+
+    @njit(cache=True)
     def row_span_kernel(mx, my, a, b, det, level, inv_a, y, x0, cols):
         """The tile columns ``(j0, j1)`` (inclusive; empty if j0 > j1) where the padded ellipse
         ``0.5 a dx^2 + b dx dy + 0.5 c dy^2 <= level`` holds on the pixel row whose centre is ``y``."""
@@ -266,8 +274,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 for jj in range(j0, j1 + 1):
                     pix = r * TILE + jj
                     raw = o * vis
-                    vis *= step
-                    step *= ratio
+                    vis, step = next_pixel_kernel(vis, step, ratio)
                     if done[pix]:
                         continue
                     alpha = min(_ALPHA_MAX, raw)
@@ -406,8 +413,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 for jj in range(j0, j1 + 1):
                     pix = r * TILE + jj
                     vis = vis_next
-                    vis_next *= step
-                    step *= ratio
+                    vis_next, step = next_pixel_kernel(vis_next, step, ratio)
                     if n >= limit[pix]:
                         continue
                     raw = o * vis
