@@ -241,7 +241,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         """
         feats, depths, feature_rows = table
         out, out_depth, out_alpha = images
-        acc, acc_depth, trans, done, walked, row_live = scratch
+        acc, acc_depth, trans, stop_t, walked, row_live = scratch
         height, width = t_final.shape
         C = feats.shape[1]
         cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype: the channel loops stay SIMD
@@ -251,7 +251,6 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         acc[:] = 0.0
         acc_depth[:] = 0.0
         trans[:] = 1.0
-        done[:] = False
         walked[:] = 0
         for r in range(TILE):
             row_live[r] = cols if r < rows else 0
@@ -275,15 +274,16 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                     pix = r * TILE + jj
                     raw = o * vis
                     vis, step = next_pixel_kernel(vis, step, ratio)
-                    if done[pix]:
+                    T = trans[pix]
+                    if T == 0.0:  # stopped (a live T is above _T_MIN); one load, no flag array
                         continue
                     alpha = min(_ALPHA_MAX, raw)
                     if alpha < _ALPHA_MIN:
                         continue
-                    T = trans[pix]
                     next_t = T * (1.0 - alpha)
                     if next_t <= _T_MIN:
-                        done[pix] = True
+                        stop_t[pix] = T
+                        trans[pix] = 0.0
                         live -= 1
                         row_live[r] -= 1
                         continue
@@ -300,10 +300,11 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
             for jj in range(cols):
                 pix = r * TILE + jj
                 i, j = y0 + r, x0 + jj
-                t_final[i, j] = trans[pix]
+                T = trans[pix] if trans[pix] != 0.0 else stop_t[pix]
+                t_final[i, j] = T
                 n_walked[i, j] = walked[pix]
                 out_depth[i, j] = acc_depth[pix]
-                out_alpha[i, j] = 1.0 - trans[pix]
+                out_alpha[i, j] = 1.0 - T
                 for ch in range(C):
                     out[i, j, ch] = acc[pix, ch]
 
@@ -319,12 +320,13 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         feats = table[0]
         C = feats.shape[1]
         for w in prange(workers):
-            # the pixels' feature and depth sums, T, stop flags and walks, and each row's live pixels
+            # the pixels' feature and depth sums, T (0 once stopped), T at the stop and walks, and
+            # each row's live pixels
             scratch = (
                 np.empty((TILE * TILE, C), feats.dtype),
                 np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.float64),
-                np.empty(TILE * TILE, np.bool_),
+                np.empty(TILE * TILE, np.float64),
                 np.empty(TILE * TILE, np.int64),
                 np.empty(TILE, np.int64),
             )
