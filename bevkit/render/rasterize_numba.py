@@ -55,6 +55,7 @@ from .numba_runtime import as_numpy, kernel_call, prefaulted, workers
 try:
     import numba
     from numba import njit, prange
+    from numba.extending import overload
 except ImportError:  # pragma: no cover - exercised through bevkit.render.api's fallback
     numba = None
 
@@ -78,6 +79,19 @@ _VECTOR_MATH = {"reassoc", "contract"}
 
 
 if numba is not None:  # without numba the api falls back to torch, or names what to install
+
+    def in_dtype_of(like, x):
+        """``x`` as a scalar of ``like``'s dtype, inside compiled code (see the overload below)."""
+        raise NotImplementedError("compiled code only")
+
+    @overload(in_dtype_of)
+    def _in_dtype_of(like, x):
+        # The channel loops stay SIMD in the features' dtype (float32 lanes for float32 features);
+        # a one-element array as the cast cost a store and a load on every pair's path (the
+        # six-view scene's kernels 6-7 % slower).
+        if like.dtype == numba.types.float32:
+            return lambda like, x: np.float32(x)
+        return lambda like, x: np.float64(x)
 
     @njit(cache=True)
     def level_kernel(o):
@@ -244,7 +258,6 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         acc, acc_depth, trans, stop_t, walked, row_live = scratch
         height, width = t_final.shape
         C = feats.shape[1]
-        cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype: the channel loops stay SIMD
         y0, x0 = (t // n_tiles_x(width)) * TILE, (t % n_tiles_x(width)) * TILE
         rows, cols = min(height - y0, TILE), min(width - x0, TILE)
         start, stop = offsets[t], offsets[t + 1]
@@ -287,8 +300,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                         live -= 1
                         row_live[r] -= 1
                         continue
-                    cast[0] = alpha * T
-                    w = cast[0]
+                    w = in_dtype_of(feats, alpha * T)
                     for ch in range(C):  # 2D indexing: a row view would count references
                         acc[pix, ch] += w * feats[row, ch]
                     acc_depth[pix] += alpha * T * z
@@ -377,7 +389,6 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         g_geo, g_feats, g_depths = grads
         height, width = t_final.shape
         C = feats.shape[1]
-        cast = np.empty(1, feats.dtype)  # a scalar in the features' dtype (see the forward)
         y0, x0 = (t // n_tiles_x(width)) * TILE, (t % n_tiles_x(width)) * TILE
         rows, cols = min(height - y0, TILE), min(width - x0, TILE)
         start = offsets[t]
@@ -426,8 +437,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                     ra = 1.0 / (1.0 - alpha)
                     T = trans[pix] * ra  # the transmittance in front of this Gaussian
                     trans[pix] = T
-                    cast[0] = alpha * T
-                    w = cast[0]
+                    w = in_dtype_of(feats, alpha * T)
                     if not touched:
                         touched = True
                         v_feat[:] = 0.0
