@@ -26,13 +26,16 @@ __all__ = [
 
 
 def _probe_kernels(dtype: torch.dtype) -> None:
-    """A one-pixel blend and the fused projection of one Gaussian, forward and backward."""
-    from .rasterize_numba import numba_blend
+    """A one-pixel blend (the renderer's, with its depth order) and the fused projection of one
+    Gaussian, forward and backward."""
+    from .rasterize_numba import numba_blend_visible
 
     means2d = torch.full((1, 2), 0.5, dtype=dtype, requires_grad=True)
     conics = torch.tensor([[1.0, 0.0, 1.0]], dtype=dtype)
-    opac = torch.full((1,), 0.5, dtype=dtype)
-    numba_blend(means2d, conics, opac, torch.ones(1, 1, dtype=dtype), 1, 1).sum().backward()
+    opac, depths = torch.full((1,), 0.5, dtype=dtype), torch.ones(1, dtype=dtype)
+    visible = torch.ones(1, dtype=torch.bool)
+    images = numba_blend_visible(means2d, conics, opac, torch.ones(1, 1, dtype=dtype), depths, visible, 1, 1)
+    sum(image.sum() for image in images).backward()
     means = torch.zeros(1, 3, dtype=dtype, requires_grad=True)
     quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=dtype)
     _warm_up_projection(means, quats, torch.ones(1, 3, dtype=dtype)).backward()

@@ -212,7 +212,8 @@ def test_a_broken_numba_falls_back_to_torch_with_one_warning(monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("LLVM ERROR: simulated\nsecond line")
 
-    monkeypatch.setattr("bevkit.render.rasterize_numba.numba_blend", broken)
+    # The probe runs the renderer's whole path: a failure in its depth order is caught too.
+    monkeypatch.setattr("bevkit.render.order_numba.front_to_back", broken)
     with pytest.warns(UserWarning, match=r"numba backend failed \(RuntimeError: LLVM ERROR: simulated\)"):
         assert select_backend("auto", torch.device("cpu"), torch.float32) == "torch"
     with warnings.catch_warnings():
