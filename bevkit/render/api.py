@@ -399,15 +399,35 @@ def _render_views_cpu(
     if covariances is None and project is _project_torch:  # one covariance for every view
         covariances, quats, scales = quat_scale_to_covariance(quats, scales), None, None
     project = functools.partial(project, eps2d=eps2d, near=near, far=far)
+    V = len(cameras)
+
+    def per_camera(t):
+        # unbind, not t[v] per view: each t[v]'s gradient is a zero [V, N, ...] tensor with one
+        # slice filled (six views of five inputs: 30 of them, 15 ms of a one-thread six-view step).
+        if t is None:
+            return [None] * V
+        return t.unbind(0) if per_view else [t] * V
+
+    inputs = {
+        name: per_camera(t)
+        for name, t in dict(
+            means=means,
+            opacities=opacities,
+            features=features,
+            covariances=covariances,
+            quats=quats,
+            scales=scales,
+        ).items()
+    }
     renders = []
     for v, cam in enumerate(cameras):
-        pick = (lambda t, v=v: t if t is None else t[v]) if per_view else (lambda t: t)
-        shape = {"covariances": pick(covariances), "quats": pick(quats), "scales": pick(scales)}
+        pick = {name: views[v] for name, views in inputs.items()}
+        shape = {"covariances": pick["covariances"], "quats": pick["quats"], "scales": pick["scales"]}
         renders.append(
             _render_one(
-                pick(means),
-                pick(opacities),
-                pick(features),
+                pick["means"],
+                pick["opacities"],
+                pick["features"],
                 cam.to(device=means.device, dtype=means.dtype),
                 width,
                 height,
