@@ -130,7 +130,7 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
             packed[k, 2], packed[k, 3], packed[k, 4] = conics[g, 0], conics[g, 1], conics[g, 2]
             packed[k, 5] = level_kernel(opac[g])
             packed[k, 6] = opac[g]
-            packed[k, 7] = math.exp(-conics[g, 0])
+            packed[k, 7] = math.exp(-packed[k, 2])  # in float64, also for float32 conics
         return packed
 
     @njit(cache=True)

@@ -117,6 +117,17 @@ def test_front_to_back_is_torchs_stable_sort_of_the_visible_depths(dtype):
     assert front_to_back(depths, torch.zeros_like(visible)).shape == (0,)
 
 
+def test_float32_stepping_keeps_float32_precision_over_whole_tile_rows():
+    """Footprints wider than a tile, in float32: the exponential stepped along 16-pixel rows stays
+    at float32 rounding of the float64 render (6e-7 here); stepping with exp(-a) computed in float32
+    drifted to 3.7e-6."""
+    means2d, conics, opac, feats = _scene_2d(120, seed=5, size=48, opacity=(0.2, 0.9), spread=60.0)
+    want = rasterize_sorted(means2d, conics, opac, feats, 48, 48)
+    got = numba_blend(means2d.float(), conics.float(), opac.float(), feats.float(), 48, 48)
+    assert want.abs().max() > 1.0
+    torch.testing.assert_close(got.double(), want, rtol=0, atol=1.5e-6)
+
+
 def test_long_tile_lists_stop_late_or_never():
     """Faint Gaussians piled on a 16 x 16 image: each tile lists hundreds; the dense middle stops
     after hundreds of them, the corners never stop."""
