@@ -118,6 +118,7 @@ def _cmd_compare(args) -> int:
         reported=args.reported,
         allow_mixed_protocols=args.allow_mixed_protocols,
         retrain=args.retrain,
+        retime=args.retime,
         runs=args.runs,
         measure_memory=not args.no_memory,
         pictures=not args.no_pictures,
@@ -333,6 +334,11 @@ def _add_compare(sub) -> None:
         help="footnote, instead of refusing, results of different protocols in one column",
     )
     p.add_argument("--retrain", action="store_true", help="train and evaluate again even if a result exists")
+    p.add_argument(
+        "--retime",
+        action="store_true",
+        help="with --budget time=MIN: time every row's warm-up again now, replacing the kept timings",
+    )
     p.add_argument("--runs", type=int, default=10, help="timed forward passes for the latency")
     p.add_argument("--no-memory", action="store_true")
     p.add_argument("--no-pictures", action="store_true")

@@ -25,8 +25,11 @@ one step per epoch, on a fast machine as on a slow one. The run gets
 ``train.budget=time=<M>min`` (so its run key differs from an equal-steps run of the same
 length); the timing is kept in ``<results_dir>/budget/`` and reused by later compares on the
 same machine (a grid completed in pieces keeps its steps and run keys), and recorded in every
-result under ``budget``. Validation, checkpoint writing and data-loader start-up per epoch are
-outside the budget.
+result under ``budget``. A machine's speed drifts between sessions (by about 15 % on the AMD dev
+machine), so rows timed on different days get unequal minutes: ``--retime`` times every row of
+one compare again, in that sitting, and replaces the kept timings (their runs then get new
+steps and run keys; the results already written keep theirs). Validation, checkpoint writing
+and data-loader start-up per epoch are outside the budget.
 """
 
 from __future__ import annotations
@@ -93,8 +96,12 @@ def parse_budget(spec) -> Budget:
     return Budget(float(match[1]))
 
 
-def check_budget_options(budget: Budget, max_steps_per_epoch: int | None, overrides) -> None:
+def check_budget_options(
+    budget: Budget, max_steps_per_epoch: int | None, overrides, retime: bool = False
+) -> None:
     """A time budget sets the steps per epoch and the epochs' scale itself: refuse a user's next to it."""
+    if retime and not budget.is_time:
+        raise CompareError("--retime times the warm-ups of a time budget; use it with --budget time=MIN")
     if not budget.is_time:
         return
     keys = {str(o).split("=", 1)[0].strip().lstrip("+") for o in overrides or ()}
@@ -195,10 +202,14 @@ def _time_warmup(overrides: list[str], runs_dir: Path, log) -> dict:
     }
 
 
-def _timing(spec: RunSpec, results_dir: Path, runs_dir: Path, log) -> tuple[dict, str]:
+def _timing(
+    spec: RunSpec, results_dir: Path, runs_dir: Path, log, retimed: set | None = None
+) -> tuple[dict, str]:
     """The warm-up timing of ``spec``'s run on this machine: read from ``results_dir/budget`` or measured.
 
-    The timing is the seed-0 config's (the seed does not change the cost of a step).
+    The timing is the seed-0 config's (the seed does not change the cost of a step). With
+    ``retimed`` (a set, for ``--retime``) a kept timing is measured again, once per config: the
+    names measured so far are added to the set.
     """
     from bevkit.eval.cost import device_name
     from bevkit.eval.results import run_key, utc_now
@@ -209,20 +220,28 @@ def _timing(spec: RunSpec, results_dir: Path, runs_dir: Path, log) -> tuple[dict
     h, w = spec.input_size
     name = f"budget/{spec.transform}-{h}x{w}-{run_key(config_to_dict(cfg), f'timing on {machine}')}.json"
     path = results_dir / name
-    if path.is_file():
+    if path.is_file() and (retimed is None or name in retimed):
         return json.loads(path.read_text()), name
+    if retimed is not None:
+        retimed.add(name)
     log(f"bevkit compare: {spec.label} {h}x{w}: timing a warm-up for the time budget")
     record = {"machine": machine, **_time_warmup(overrides, runs_dir, log), "created": utc_now()}
     write_json_atomic(path, record)
     return record, name
 
 
-def time_budget_specs(specs: list[RunSpec], budget: Budget, results_dir, runs_dir, log=None) -> list[RunSpec]:
-    """The specs with the steps per epoch that fill ``budget.minutes``, and what was measured for them."""
+def time_budget_specs(
+    specs: list[RunSpec], budget: Budget, results_dir, runs_dir, log=None, retime: bool = False
+) -> list[RunSpec]:
+    """The specs with the steps per epoch that fill ``budget.minutes``, and what was measured for them.
+
+    ``retime``: time every distinct config again now instead of reading a kept timing.
+    """
     log = log or logger.info
     out, said = [], set()
+    retimed = set() if retime else None
     for spec in specs:
-        timing, name = _timing(spec, Path(results_dir), Path(runs_dir), log)
+        timing, name = _timing(spec, Path(results_dir), Path(runs_dir), log, retimed)
         per_step = timing["seconds_per_step"]
         steps, scale = fill_minutes(
             budget.minutes, per_step, timing["stage_epochs"], timing["natural_steps_per_epoch"]

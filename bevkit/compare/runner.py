@@ -297,6 +297,7 @@ def run_grid(
     preview_samples: int = 3,
     budget="steps",
     threshold_rule: str = "fixed",
+    retime: bool = False,
     progress: bool = True,
     keep_going: bool = False,
     log=None,
@@ -305,7 +306,8 @@ def run_grid(
 
     ``budget`` (``"steps"`` or ``"time=<minutes>"``, see :mod:`bevkit.compare.budget`) sets the
     runs' lengths after the data is checked; ``threshold_rule`` (``"fixed"`` or ``"best-val"``) is
-    the rule the results are evaluated (or derived) under. With ``keep_going`` a spec whose
+    the rule the results are evaluated (or derived) under; ``retime`` times a time budget's
+    warm-ups again instead of reusing the kept ones. With ``keep_going`` a spec whose
     training or evaluation raises is recorded as ``"failed"`` (its table cells say why) and the
     grid goes on; otherwise the error propagates. An ablation row whose switch would change
     nothing (w/o DINO of a full run without a teacher) is ``"skipped"``, its cells say why.
@@ -322,7 +324,7 @@ def run_grid(
     configs, notes = _preflight(specs, Path(runs_dir))
     budget = parse_budget(budget)
     if budget.is_time:  # the steps that fill the minutes, timed on this machine
-        specs = time_budget_specs(specs, budget, results_dir, runs_dir, grid.say)
+        specs = time_budget_specs(specs, budget, results_dir, runs_dir, grid.say, retime=retime)
         configs = [_spec_config(s, Path(runs_dir)) for s in specs]
     out: list[GridRun] = []
     bar = tqdm(
@@ -622,6 +624,7 @@ def run_compare(
     reported: bool = False,
     allow_mixed_protocols: bool = False,
     retrain: bool = False,
+    retime: bool = False,
     warmup: int = 3,
     runs: int = 10,
     measure_memory: bool = True,
@@ -656,14 +659,14 @@ def run_compare(
         reported: add the published nuScenes numbers as a separate, labelled block.
         allow_mixed_protocols: footnote, instead of refusing, results of different protocols in a column.
         pictures: write the pictures next to the tables.
-        retrain, warmup, runs, measure_memory, preview_samples, progress, keep_going, log: as in
-            :func:`run_grid`.
+        retrain, retime, warmup, runs, measure_memory, preview_samples, progress, keep_going, log: as
+            in :func:`run_grid` (``retime`` needs a time budget).
     """
     t0 = time.time()
     tasks, sizes, overrides = _setting_defaults(setting, tasks, sizes, preset, ablation, overrides)
     sizes = parse_sizes(sizes)
     budget, threshold_rule = parse_budget(budget), check_threshold_rule(threshold_rule)
-    check_budget_options(budget, max_steps_per_epoch, overrides)
+    check_budget_options(budget, max_steps_per_epoch, overrides, retime)
     shared = dict(preset=preset, epochs=epochs, max_steps_per_epoch=max_steps_per_epoch, overrides=overrides)
     specs = _compare_specs(tasks, transforms, sizes, ablation, per_task, {**shared, "seeds": seeds})
     task_list = list(check_grid_tasks(tasks))
@@ -674,7 +677,7 @@ def run_compare(
         warmup=warmup, runs=runs, measure_memory=measure_memory, preview_samples=preview_samples
     )
     grid_options = dict(retrain=retrain, progress=progress, keep_going=keep_going, log=log, **evaluation)
-    grid_options.update(budget=budget, threshold_rule=threshold_rule)
+    grid_options.update(budget=budget, threshold_rule=threshold_rule, retime=retime)
     grid_runs = run_grid(specs, results_dir=results_dir, runs_dir=runs_dir, **grid_options) if specs else []
     guard = dict(reported=reported, allow_mixed_protocols=allow_mixed_protocols)
     tables = build_compare_tables(grid_runs, extra, task_list, sizes, ablation=ablation, **guard)

@@ -453,6 +453,27 @@ def test_a_time_budget_times_a_real_warm_up_once(tiny_world, tmp_path, monkeypat
         [spec], budget_module.Budget(10), tmp_path / "results", tmp_path / "runs", log=lambda m: None
     )
     assert again.overrides == timed.overrides
+    # --retime measures again, once per config (two seeds share one timing), and replaces the kept one.
+    calls = []
+
+    def warm_up_again(overrides, runs_dir, log):
+        calls.append(overrides)
+        kept = {k: timing[k] for k in ("stage_epochs", "natural_steps_per_epoch", "warmup")}
+        return {**kept, "seconds_per_step": {"train": 2 * per_step}}
+
+    monkeypatch.setattr(budget_module, "_time_warmup", warm_up_again)
+    two_seeds = build_grid("vehicle", ["lss"], "96x160", overrides=overrides, seeds=2)
+    retimed = budget_module.time_budget_specs(
+        two_seeds,
+        budget_module.Budget(10),
+        tmp_path / "results",
+        tmp_path / "runs",
+        log=lambda m: None,
+        retime=True,
+    )
+    assert len(calls) == 1 and [f.name for f in (tmp_path / "results" / "budget").iterdir()] == [file.name]
+    assert json.loads(file.read_text())["seconds_per_step"] == {"train": 2 * per_step}
+    assert [r.budget["seconds_per_step"] for r in retimed] == [{"train": 2 * per_step}] * 2
 
 
 @pytest.mark.slow

@@ -280,6 +280,8 @@ def test_budget_options_and_the_steps_that_fill_the_minutes():
     with pytest.raises(CompareError, match="drop --max-steps-per-epoch"):
         check_budget_options(Budget(5), None, ["train.max_steps_per_epoch=3"])
     check_budget_options(Budget(), 10, [])  # equal steps: the user's steps are the budget
+    with pytest.raises(CompareError, match="--retime times the warm-ups of a time budget"):
+        check_budget_options(Budget(), None, [], retime=True)
     # Staged: one step of every epoch costs 1 * 0.5 + 2 * 0.2 + 1 * 0.4 = 1.3 s; 60 s fit 46 of them.
     per_step = {"pretrain": 0.5, "head": 0.2, "joint": 0.4}
     assert steps_per_epoch_for(1.0, per_step, {"pretrain": 1, "head": 2, "joint": 1}) == 46
