@@ -24,27 +24,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 import test_bench_render as cases  # noqa: E402
 from bench_common import BENCH_THREADS  # noqa: E402
 
-from bevkit.render import rasterize_gaussians_batched  # noqa: E402
-
 SCENES = {"bev_40k": 40_000, "bev_160k": 160_000}
-
-
-def six_views_step(backend: str):
-    """The six-view case of ``test_bench_six_views_32k_each``."""
-    cams, means, quats, scales, opac, feats = cases.view_scene(32_768)
-    inputs = [t.clone().requires_grad_() for t in (means, quats, scales, opac, feats)]
-
-    def step():
-        m, q, s, o, f = inputs
-        out = rasterize_gaussians_batched(m, o, f, cams, 240, 112, quats=q, scales=s, backend=backend)
-        (out.features.square().mean() + out.depth.mean() + out.alpha.mean()).backward()
-
-    return step
 
 
 def make_step(case: str, backend: str):
     if case == "six_views_32k_each":
-        return six_views_step(backend)
+        return cases.six_views_step(backend)
     return cases._bev_step(cases.bev_scene(SCENES[case]), backend)
 
 

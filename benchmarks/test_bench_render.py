@@ -151,8 +151,8 @@ def test_bench_bev_160k(benchmark, backend):
     _run(benchmark, _bev_step(scene, backend), rounds=3)
 
 
-@per_backend
-def test_bench_six_views_32k_each(benchmark, backend):
+def six_views_step(backend):
+    """One forward plus backward of the six-view case (its scene: :func:`view_scene` with 32k each)."""
     cams, means, quats, scales, opac, feats = view_scene(32_768)
     inputs = [t.clone().requires_grad_() for t in (means, quats, scales, opac, feats)]
 
@@ -161,6 +161,13 @@ def test_bench_six_views_32k_each(benchmark, backend):
         out = rasterize_gaussians_batched(m, o, f, cams, 240, 112, quats=q, scales=s, backend=backend)
         (out.features.square().mean() + out.depth.mean() + out.alpha.mean()).backward()
 
+    return step
+
+
+@per_backend
+def test_bench_six_views_32k_each(benchmark, backend):
+    step = six_views_step(backend)
+    cams, means, quats, scales, opac, feats = view_scene(32_768)
     with torch.no_grad():
         out = rasterize_gaussians_batched(
             means, opac, feats, cams, 240, 112, quats=quats, scales=scales, backend="torch"

@@ -408,26 +408,16 @@ def _render_views_cpu(
             return [None] * V
         return t.unbind(0) if per_view else [t] * V
 
-    inputs = {
-        name: per_camera(t)
-        for name, t in dict(
-            means=means,
-            opacities=opacities,
-            features=features,
-            covariances=covariances,
-            quats=quats,
-            scales=scales,
-        ).items()
-    }
+    views = [per_camera(t) for t in (means, opacities, features, covariances, quats, scales)]
     renders = []
     for v, cam in enumerate(cameras):
-        pick = {name: views[v] for name, views in inputs.items()}
-        shape = {"covariances": pick["covariances"], "quats": pick["quats"], "scales": pick["scales"]}
+        means_v, opacities_v, features_v, covariances_v, quats_v, scales_v = (each[v] for each in views)
+        shape = {"covariances": covariances_v, "quats": quats_v, "scales": scales_v}
         renders.append(
             _render_one(
-                pick["means"],
-                pick["opacities"],
-                pick["features"],
+                means_v,
+                opacities_v,
+                features_v,
                 cam.to(device=means.device, dtype=means.dtype),
                 width,
                 height,
