@@ -384,11 +384,12 @@ def _write_pictures(
 ) -> None:
     from bevkit.eval.plots import plot_class_predictions, plot_iou_bars, plot_iou_vs_latency, plot_predictions
 
-    rows, seen = [], set()
+    # Every seed's result per row label, in the grid's order: the charts draw mean ± std as the tables do.
+    by_label: dict[str, list[dict]] = {}
     for r in runs:
-        if r.result is not None and tuple(r.spec.input_size) == tuple(size) and r.spec.label not in seen:
-            rows.append((r.spec.label, r.result))
-            seen.add(r.spec.label)
+        if r.result is not None and tuple(r.spec.input_size) == tuple(size):
+            by_label.setdefault(r.spec.label, []).append(r.result)
+    rows = list(by_label.items())
     if rows and list(tasks) == [PON_TASK]:
         title = f"IoU per class in PON's setting at {size[0]}x{size[1]}"
         classes = [class_task(c) for c in TABLE_CLASSES]

@@ -22,6 +22,7 @@ from bevkit.geometry import BEVGrid
 from bevkit.io import atomic_write
 
 from .results import entry_key, threshold_rule_of
+from .tables.model import mean_std
 
 __all__ = [
     "PREVIEW_FORMAT",
@@ -30,13 +31,17 @@ __all__ = [
     "plot_predictions",
     "plot_class_predictions",
     "plot_iou_bars",
+    "iou_bars_figure",
     "plot_iou_vs_latency",
+    "seed_iou",
     "headline_visibility",
 ]
 
 PREVIEW_FORMAT = 1
 # The visibility setting each task is ranked by in the pictures (the paper's pedestrian and lane tables).
 _HEADLINE_VIS = {"vehicle": 1, "pedestrian": 2}
+# A chart's rows: ``(label, result)``, or ``(label, [its seeds' results])``.
+ChartRows = list[tuple[str, dict | list[dict]]]
 
 
 def headline_visibility(task: str) -> int:
@@ -295,8 +300,8 @@ def _headline_iou(result: dict, task: str) -> float | None:
     return None if v is None else 100.0 * v
 
 
-def _iou_axis_label(rows: list[tuple[str, dict]]) -> str:
-    rules = sorted({threshold_rule_of(r) for _, r in rows})
+def _iou_axis_label(rows: ChartRows) -> str:
+    rules = sorted({threshold_rule_of(r) for _, results in rows for r in _row_results(results)})
     return "IoU at 0.5 (%)" if rules == ["fixed"] else f"IoU, threshold {' / '.join(rules)} (%)"
 
 
@@ -307,10 +312,37 @@ def _task_label(task: str) -> str:
     return task if task in MAP_TASKS or vis == 1 else f"{task} (vis>={vis})"
 
 
-def plot_iou_bars(rows: list[tuple[str, dict]], tasks, out_path: str | Path, *, title: str = "") -> Path:
-    """Grouped bars: IoU (%) per task (groups) and row (bars). ``rows`` = ``[(label, result)]``.
+def _row_results(row_results: dict | list[dict]) -> list[dict]:
+    """A row's results: one result dict, or the list of its seeds' results."""
+    return list(row_results) if isinstance(row_results, list | tuple) else [row_results]
 
-    The IoU is the one the results' threshold rule reports (at 0.5 under ``fixed``).
+
+def seed_iou(row_results: dict | list[dict], task: str) -> tuple[float | None, float | None, int]:
+    """``(mean, std, n)`` of a row's headline IoU (%) over its seeds' results, as the tables
+    compute it (the sample std, ddof=1; None for a single run); ``(None, None, 0)`` without one."""
+    values = [v for v in (_headline_iou(r, task) for r in _row_results(row_results)) if v is not None]
+    if not values:
+        return None, None, 0
+    mean, std = mean_std(values)
+    return mean, std, len(values)
+
+
+def _seeds_note(rows) -> str:
+    n = max(len(_row_results(results)) for _, results in rows)
+    return f", mean ± std over {n} seeds" if n > 1 else ""
+
+
+def plot_iou_bars(rows: ChartRows, tasks, out_path: str | Path, *, title: str = "") -> Path:
+    """Grouped bars: IoU (%) per task (groups) and row (bars); see :func:`iou_bars_figure`."""
+    return _save_figure(iou_bars_figure(rows, tasks, title=title), out_path)
+
+
+def iou_bars_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
+    """Grouped bars of IoU (%) per task and row. ``rows`` = ``[(label, result or [results])]``.
+
+    A row of several seeds' results is drawn at their mean with a ``± std`` error bar, as the
+    tables print it. The IoU is the one the results' threshold rule reports (at 0.5 under
+    ``fixed``).
     """
     tasks = list(tasks)
     if not rows or not tasks:
@@ -319,54 +351,63 @@ def plot_iou_bars(rows: list[tuple[str, dict]], tasks, out_path: str | Path, *, 
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / len(rows)
     cmap = _row_colors(len(rows))
-    for k, (label, result) in enumerate(rows):
-        values = [_headline_iou(result, t) for t in tasks]
+    top = 1.0
+    for k, (label, results) in enumerate(rows):
+        stats = [seed_iou(results, t) for t in tasks]
         xs = np.arange(len(tasks)) + (k - (len(rows) - 1) / 2) * width
-        heights = [0.0 if v is None else v for v in values]
+        heights = [0.0 if mean is None else mean for mean, _, _ in stats]
+        spreads = [0.0 if std is None else std for _, std, _ in stats]
         bars = ax.bar(xs, heights, width=width * 0.95, label=label, color=cmap[k])
-        for bar, v in zip(bars, values, strict=True):
-            text = "n/a" if v is None else f"{v:.1f}"
+        if any(spreads):
+            ax.errorbar(xs, heights, yerr=spreads, fmt="none", ecolor="black", elinewidth=0.8, capsize=2)
+        for bar, (mean, std, _), spread in zip(bars, stats, spreads, strict=True):
+            text = "n/a" if mean is None else f"{mean:.1f}" if std is None else f"{mean:.1f}±{std:.1f}"
             ax.annotate(
                 text,
-                (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                (bar.get_x() + bar.get_width() / 2, bar.get_height() + spread),
                 ha="center",
                 va="bottom",
                 fontsize=7,
                 xytext=(0, 1),
                 textcoords="offset points",
             )
+            top = max(top, bar.get_height() + spread)
     ax.set_xticks(np.arange(len(tasks)))
     ax.set_xticklabels([_task_label(t) for t in tasks], fontsize=9)
-    ax.set_ylabel(_iou_axis_label(rows))
-    top = max([v for _, r in rows for v in (_headline_iou(r, t) for t in tasks) if v is not None] + [1.0])
+    ax.set_ylabel(_iou_axis_label(rows) + _seeds_note(rows), fontsize=8)
     ax.set_ylim(0, top * 1.2)
     ax.legend(fontsize=8, frameon=False)
     ax.grid(axis="y", alpha=0.3)
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    return _save_figure(fig, out_path)
+    return fig
 
 
-def plot_iou_vs_latency(
-    rows: list[tuple[str, dict]], tasks, out_path: str | Path, *, title: str = ""
-) -> Path:
-    """IoU (%, the results' threshold rule) against batch-1 latency (ms): a panel per task, a dot per row."""
+def plot_iou_vs_latency(rows: ChartRows, tasks, out_path: str | Path, *, title: str = "") -> Path:
+    """IoU (%, the results' threshold rule) against batch-1 latency (ms): a panel per task, a dot
+    per row; a row of several seeds at the means of both, with ``± std`` error bars."""
     tasks = list(tasks)
     if not rows or not tasks:
         raise ValueError("plot_iou_vs_latency needs at least one row and one task")
     fig = Figure(figsize=(3.4 * len(tasks), 3.4), dpi=100)
     colors = _row_colors(len(rows))
+    device = _row_results(rows[0][1])[0].get("device", "?").split(" (")[0]
     for j, task in enumerate(tasks):
         ax = fig.add_subplot(1, len(tasks), j + 1)
-        for k, (label, result) in enumerate(rows):
-            iou, latency = _headline_iou(result, task), result.get("latency_ms")
-            if iou is None or latency is None:
+        for k, (label, results) in enumerate(rows):
+            iou, iou_std, _ = seed_iou(results, task)
+            latencies = [r["latency_ms"] for r in _row_results(results) if r.get("latency_ms") is not None]
+            if iou is None or not latencies:
                 continue
-            ax.scatter([latency], [iou], color=colors[k], s=36, zorder=3)
+            latency, latency_std = mean_std(latencies)
+            ax.errorbar(
+                [latency], [iou], xerr=latency_std, yerr=iou_std, fmt="o", color=colors[k],
+                markersize=6, elinewidth=0.8, capsize=2, zorder=3,
+            )  # fmt: skip
             ax.annotate(label, (latency, iou), fontsize=7, xytext=(4, 3), textcoords="offset points")
-        ax.set_xlabel(f"latency (ms, batch 1, {rows[0][1].get('device', '?').split(' (')[0]})")
-        ax.set_ylabel(_iou_axis_label(rows))
+        ax.set_xlabel(f"latency (ms, batch 1, {device})")
+        ax.set_ylabel(_iou_axis_label(rows) + _seeds_note(rows), fontsize=8)
         ax.set_title(_task_label(task), fontsize=9)
         ax.grid(alpha=0.3)
         ax.margins(x=0.25, y=0.25)

@@ -11,6 +11,7 @@ import torch
 from bevkit.compare import ABLATIONS, CompareError, ablation_grid, build_grid, parse_sizes, run_compare
 from bevkit.config import build_config
 from bevkit.data.protocol import DataError
+from bevkit.eval import plots
 from bevkit.eval.evaluate import evaluate_checkpoint
 from bevkit.eval.tables import ProtocolMismatchError
 from bevkit.transforms.registry import UnknownTransformError
@@ -353,7 +354,7 @@ def test_a_task_the_dataset_has_no_targets_for_stops_compare_before_training(tin
 
 
 # ----------------------------------------------------------------------------- seeds, rules, budgets
-def test_seeds_are_runs_of_their_own_and_complete_a_grid_in_pieces(setup, tmp_path):
+def test_seeds_are_runs_of_their_own_and_complete_a_grid_in_pieces(setup, tmp_path, monkeypatch):
     kwargs, first, _ = setup
     args = {**kwargs, "transforms": "lss", "out_dir": tmp_path, "pictures": False, "log": lambda m: None}
     res = run_compare(**args, seeds=2, progress=False)
@@ -378,6 +379,11 @@ def test_seeds_are_runs_of_their_own_and_complete_a_grid_in_pieces(setup, tmp_pa
         assert not Path(run["result"]).is_absolute() and (tmp_path / run["result"]).resolve().is_file()
     again = run_compare(**args, seeds=2, progress=False)
     assert [r.action for r in again.runs] == ["reused", "reused"]
+    # The charts get every seed's result of a row, to draw the mean ± std of the cell above.
+    drawn = {}
+    monkeypatch.setattr(plots, "plot_iou_bars", lambda rows, tasks, path, **kw: drawn.update(rows) or path)
+    run_compare(**{**args, "pictures": True}, seeds=2, progress=False)
+    assert [r["config"]["run_key"] for r in drawn["lss"]] == [r["config"]["run_key"] for r in (seed0, seed1)]
 
 
 def test_a_result_records_its_rule_budget_and_lss_reach_is_noted(setup):
