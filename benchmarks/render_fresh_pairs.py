@@ -1,8 +1,8 @@
 """The numba backend's speed-up over the torch backend, each case in a fresh process, repeated.
 
 Issue 16's protocol for the rasteriser's speed-up: pytest-benchmark, each heavy case in its own
-process, the median of repeated runs. One fresh pair says little on a noisy machine (the same
-case's torch median has moved by 1.4x between two processes), so this runs ``--pairs`` of them
+process, the median of repeated runs. One fresh pair says little on a noisy machine (the torch
+backend's 40k median ranged 152-258 ms over five processes in ten minutes), so this runs ``--pairs`` of them
 per case, the two backends' processes one after the other with their order swapped on every
 other pair, and prints each pair's ratio of the medians and the median over the pairs:
 
