@@ -327,9 +327,11 @@ def seed_iou(row_results: dict | list[dict], task: str) -> tuple[float | None, f
     return mean, std, len(values)
 
 
-def _seeds_note(rows) -> str:
-    n = max(len(_row_results(results)) for _, results in rows)
-    return f", mean ± std over {n} seeds" if n > 1 else ""
+def _seeds_note(rows: ChartRows) -> str:
+    counts = {len(_row_results(results)) for _, results in rows}
+    if max(counts) == 1:
+        return ""
+    return f", mean ± std over {'' if len(counts) == 1 else 'up to '}{max(counts)} seeds"
 
 
 def plot_iou_bars(rows: ChartRows, tasks, out_path: str | Path, *, title: str = "") -> Path:

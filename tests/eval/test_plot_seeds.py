@@ -55,7 +55,7 @@ def test_the_bars_stand_at_the_seed_means_with_their_spread():
         pytest.approx((10.0, 14.0)),
         pytest.approx((24.0 - lane_std, 24.0 + lane_std)),
     ]
-    assert "mean ± std over 3 seeds" in ax.get_ylabel()
+    assert ax.get_ylabel().endswith("mean ± std over up to 3 seeds")  # rows of 3 and of 1
 
 
 def test_a_single_run_per_row_has_no_error_bars_and_no_seed_note():
