@@ -22,6 +22,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bevkit.io import write_json_atomic
+
 HERE = Path(__file__).parent
 CASES = ("bev_40k", "bev_160k", "six_views_32k_each")
 BACKENDS = ("torch", "numba")
@@ -71,7 +73,7 @@ def main() -> None:
         print(f"{case}: per-pair ratios {', '.join(f'{r:.2f}' for r in ratios)}; "
               f"median {statistics.median(ratios):.2f}x")  # fmt: skip
     if args.out:
-        args.out.write_text(json.dumps(reports, indent=1))
+        write_json_atomic(args.out, reports, indent=1)  # a run killed halfway leaves the old file
 
 
 if __name__ == "__main__":
