@@ -54,8 +54,10 @@ from .numba_runtime import as_numpy, kernel_call, prefaulted, workers
 
 try:
     import numba
+    from llvmlite import ir
     from numba import njit, prange
-    from numba.extending import overload
+    from numba.core import cgutils
+    from numba.extending import intrinsic, overload
 except ImportError:  # pragma: no cover - exercised through bevkit.render.api's fallback
     numba = None
 
@@ -78,7 +80,49 @@ _SPAN_PAD = 1e-6
 _VECTOR_MATH = {"reassoc", "contract"}
 
 
+# How many list entries ahead the tile kernels fetch a Gaussian's rows (see ``prefetch``).
+_AHEAD_FORWARD = 3
+_AHEAD_BACKWARD = 2
+
 if numba is not None:  # without numba the api falls back to torch, or names what to install
+
+    @intrinsic
+    def prefetch(typingctx, arr, i, j):
+        """Ask the CPU for the cache line of ``arr[i, j]`` (``arr[i]`` if 1D), to read and keep.
+
+        A tile's Gaussians are in depth order, so their rows of the packed table, the features and
+        the gradient buffers lie at random places in arrays of megabytes; each Gaussian's first
+        touch of them waited on memory. Fetched a few entries ahead, while the current Gaussian's
+        pixels run, the 40k BEV scene's kernels took 20 % less time (forward 43 -> 32 ms, backward
+        71 -> 59 ms, one thread; docs/rasteriser.md). numba has no prefetch, hence LLVM's intrinsic.
+        """
+
+        def codegen(context, builder, signature, args):
+            aryty = signature.args[0]
+            ary = context.make_array(aryty)(context, builder, args[0])
+            index = [args[1], args[2]][: aryty.ndim]
+            ptr = cgutils.get_item_pointer(context, builder, aryty, ary, index, wraparound=False)
+            i8p, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
+            # The intrinsic's name carries the pointer type: "p0" under opaque pointers (LLVM 15+).
+            name = "llvm.prefetch.p0" if str(i8p) == "ptr" else "llvm.prefetch.p0i8"
+            fn = cgutils.get_or_insert_function(
+                builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]), name
+            )
+            # (address, read, keep in every cache level, data cache)
+            builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+            return context.get_dummy_value()
+
+        return numba.types.void(arr, numba.types.intp, numba.types.intp), codegen
+
+    @njit(cache=True)
+    def prefetch_gaussian_kernel(per_gaussian, per_row, per_row_scalar, g, row):
+        """Prefetch row ``g`` of ``per_gaussian [M, K]``, row ``row`` of ``per_row [N, C]`` (every
+        64-byte line) and element ``row`` of ``per_row_scalar [N]``."""
+        prefetch(per_gaussian, g, 0)
+        prefetch(per_row_scalar, row, 0)
+        step = max(1, 64 // per_row.itemsize)
+        for ch in range(0, per_row.shape[1], step):
+            prefetch(per_row, row, ch)
 
     def in_dtype_of(like, x):
         """``x`` as a scalar of ``like``'s dtype, inside compiled code (see the overload below)."""
@@ -270,6 +314,11 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         live = rows * cols
         for k in range(start, stop):
             g = ids[k]
+            if k + _AHEAD_FORWARD < stop:
+                ahead = ids[k + _AHEAD_FORWARD]
+                prefetch_gaussian_kernel(packed, feats, depths, ahead, feature_rows[ahead])
+                if k + 2 * _AHEAD_FORWARD < stop:
+                    prefetch(feature_rows, ids[k + 2 * _AHEAD_FORWARD], 0)
             mx, my, a, b, c, level, o, ratio, det, inv_a, r0, r1 = gaussian_in_tile_kernel(
                 packed, g, y0, rows
             )
@@ -405,6 +454,11 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 furthest = max(furthest, limit[pix])
         for n in range(furthest - 1, -1, -1):
             g = ids[start + n]
+            if n >= _AHEAD_BACKWARD:
+                ahead = ids[start + n - _AHEAD_BACKWARD]
+                ahead_row = feature_rows[ahead]
+                prefetch_gaussian_kernel(packed, feats, depths, ahead, ahead_row)
+                prefetch_gaussian_kernel(g_geo, g_feats, g_depths, ahead, ahead_row)
             mx, my, a, b, c, level, o, ratio, det, inv_a, r0, r1 = gaussian_in_tile_kernel(
                 packed, g, y0, rows
             )
