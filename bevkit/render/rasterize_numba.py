@@ -595,7 +595,7 @@ class NumbaBlend(torch.autograd.Function):
         with kernel_call():
             forward(packed, table, offsets, ids, images, t_final, n_walked, workers())
         ctx.binned = (packed, table, offsets, ids, t_final, n_walked)
-        ctx.geo_rows, ctx.n_geo, ctx.dtype = geo_rows, means2d.shape[0], features.dtype
+        ctx.geo_rows, ctx.n_geo = geo_rows, means2d.shape[0]
         return tuple(torch.from_numpy(image) for image in images)
 
     @staticmethod
@@ -618,11 +618,15 @@ class NumbaBlend(torch.autograd.Function):
             sum_workers(g_geo)
             sum_workers(g_feats)
             sum_workers(g_depths[..., None])
-        v_geo = torch.zeros(ctx.n_geo, 6, dtype=ctx.dtype)
-        v_geo[ctx.geo_rows] = torch.from_numpy(g_geo[0]).to(ctx.dtype)  # rows are distinct
-        g_depths = torch.from_numpy(g_depths[0]).to(ctx.dtype)
-        g_feats = torch.from_numpy(g_feats[0])
-        return v_geo[:, 0:2], v_geo[:, 2:5], v_geo[:, 5], g_feats, g_depths, None, None, None, None
+        # NumPy, not torch: a parallel torch op here leaves a spinning OpenMP thread beside the
+        # projection's backward kernel that autograd runs next (docs/rasteriser.md).
+        v_geo = np.zeros((ctx.n_geo, 6), feats.dtype)
+        v_geo[as_numpy(ctx.geo_rows)] = g_geo[0]  # rows are distinct
+        v_means2d, v_conics, v_opac = (
+            torch.from_numpy(np.ascontiguousarray(v_geo[:, cols])) for cols in (slice(0, 2), slice(2, 5), 5)
+        )
+        g_depths = torch.from_numpy(g_depths[0].astype(feats.dtype))
+        return v_means2d, v_conics, v_opac, torch.from_numpy(g_feats[0]), g_depths, None, None, None, None
 
 
 def numba_blend_visible(means2d, conics, opacities, features, depths, visible, height, width):
