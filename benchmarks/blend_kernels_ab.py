@@ -74,7 +74,7 @@ def run_kernels(module, binned, grad_images, clock):
     from bevkit.render.numba_runtime import kernel_call, prefaulted, workers
 
     packed, table, offsets, ids, t_final, n_walked = binned
-    _, _, forward, backward, _ = module._compiled()
+    forward, backward = module._compiled()[2:4]
     feats = table[0]
     H, W = t_final.shape
     images = tuple(prefaulted(shape, feats.dtype) for shape in ((H, W, feats.shape[1]), (H, W), (H, W)))

@@ -559,12 +559,41 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
                 for j in range(buffers.shape[2]):
                     buffers[0, i, j] += buffers[w, i, j]
 
+    @njit(parallel=True, cache=True)
+    def scatter_geo_kernel(g_geo, geo_rows, v_means2d, v_conics, v_opac):
+        """The workers' ``g_geo [workers, M, 6]`` (front-to-back order), summed in worker order, into
+        rows ``geo_rows`` of the means', conics' and opacities' gradients (the other rows stay 0).
+
+        In one compiled pass: the same step in NumPy (a zero table, a fancy-index assignment, three
+        column copies) took 9 ms of the 160k BEV step's backward, and in torch its parallel ops
+        left a spinning OpenMP thread beside the projection's backward kernel.
+        """
+        for k in prange(geo_rows.shape[0]):
+            g = geo_rows[k]
+            for q in range(6):
+                total = g_geo[0, k, q]
+                for w in range(1, g_geo.shape[0]):
+                    total += g_geo[w, k, q]
+                if q < 2:
+                    v_means2d[g, q] = total
+                elif q < 5:
+                    v_conics[g, q - 2] = total
+                else:
+                    v_opac[g] = total
+
 
 def _compiled():
     """The kernels (compiled, or loaded from numba's cache, on first use)."""
     if numba is None:
         raise ImportError("numba is not installed")
-    return pack_kernel, bin_tiles_kernel, forward_kernel, backward_kernel, sum_workers_kernel
+    return (
+        pack_kernel,
+        bin_tiles_kernel,
+        forward_kernel,
+        backward_kernel,
+        sum_workers_kernel,
+        scatter_geo_kernel,
+    )
 
 
 class NumbaBlend(torch.autograd.Function):
@@ -600,7 +629,7 @@ class NumbaBlend(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, *grad_images):
-        *_, backward, sum_workers = _compiled()
+        *_, backward, sum_workers, scatter_geo = _compiled()
         packed, table, offsets, ids, t_final, n_walked = ctx.binned
         feats = table[0]
         shapes = ((*t_final.shape, feats.shape[1]), t_final.shape, t_final.shape)
@@ -613,20 +642,26 @@ class NumbaBlend(torch.autograd.Function):
         g_geo = prefaulted((n_workers, packed.shape[0], 6), np.float64)
         g_feats = prefaulted((n_workers, *feats.shape), feats.dtype)
         g_depths = prefaulted((n_workers, feats.shape[0]), np.float64)
+        v_geo = (
+            prefaulted((ctx.n_geo, 2), feats.dtype),
+            prefaulted((ctx.n_geo, 3), feats.dtype),
+            prefaulted(ctx.n_geo, feats.dtype),
+        )
         with kernel_call():
             backward(packed, table, offsets, ids, t_final, n_walked, grads, g_geo, g_feats, g_depths)
-            sum_workers(g_geo)
+            scatter_geo(g_geo, as_numpy(ctx.geo_rows), *v_geo)
             sum_workers(g_feats)
             sum_workers(g_depths[..., None])
-        # NumPy, not torch: a parallel torch op here leaves a spinning OpenMP thread beside the
-        # projection's backward kernel that autograd runs next (docs/rasteriser.md).
-        v_geo = np.zeros((ctx.n_geo, 6), feats.dtype)
-        v_geo[as_numpy(ctx.geo_rows)] = g_geo[0]  # rows are distinct
-        v_means2d, v_conics, v_opac = (
-            torch.from_numpy(np.ascontiguousarray(v_geo[:, cols])) for cols in (slice(0, 2), slice(2, 5), 5)
+        g_depths = torch.from_numpy(g_depths[0].astype(feats.dtype, copy=False))
+        return (
+            *(torch.from_numpy(v) for v in v_geo),
+            torch.from_numpy(g_feats[0]),
+            g_depths,
+            None,
+            None,
+            None,
+            None,
         )
-        g_depths = torch.from_numpy(g_depths[0].astype(feats.dtype))
-        return v_means2d, v_conics, v_opac, torch.from_numpy(g_feats[0]), g_depths, None, None, None, None
 
 
 def numba_blend_visible(means2d, conics, opacities, features, depths, visible, height, width):
