@@ -34,7 +34,9 @@ lands in the rows it came from.
 
 The hot loops index 2D arrays (``feats[g, ch]``) rather than taking row views, whose
 reference counting is an atomic shared by the threads, and every large buffer is filled
-before a parallel loop (:func:`~bevkit.render.numba_runtime.prefaulted`).
+before a parallel loop (:func:`~bevkit.render.numba_runtime.prefaulted`). A tile's Gaussians
+are in depth order, so their rows lie at random places in large arrays: the tile kernels
+:func:`prefetch` each one's rows a few list entries ahead.
 
 Why numba: no pip-installable, differentiable CPU Gaussian rasteriser exists, and numba
 compiles the loops with the LLVM it ships (no system compiler, nothing to build at install
