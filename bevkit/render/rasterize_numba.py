@@ -95,8 +95,9 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
         A tile's Gaussians are in depth order, so their rows of the packed table, the features and
         the gradient buffers lie at random places in arrays of megabytes; each Gaussian's first
         touch of them waited on memory. Fetched a few entries ahead, while the current Gaussian's
-        pixels run, the 40k BEV scene's kernels took 20 % less time (forward 43 -> 32 ms, backward
-        71 -> 59 ms, one thread; docs/rasteriser.md). numba has no prefetch, hence LLVM's intrinsic.
+        pixels run, the 40k BEV scene's kernels took about a quarter less time (forward 45 -> 33 ms,
+        backward 74 -> 57 ms, one thread; docs/rasteriser.md). numba has no prefetch, hence LLVM's
+        intrinsic.
         """
 
         def codegen(context, builder, signature, args):
@@ -564,7 +565,8 @@ if numba is not None:  # without numba the api falls back to torch, or names wha
     @njit(parallel=True, cache=True)
     def scatter_geo_kernel(g_geo, geo_rows, v_means2d, v_conics, v_opac):
         """The workers' ``g_geo [workers, M, 6]`` (front-to-back order), summed in worker order, into
-        rows ``geo_rows`` of the means', conics' and opacities' gradients (the other rows stay 0).
+        rows ``geo_rows`` (distinct) of the means', conics' and opacities' gradients (the other rows
+        stay 0).
 
         In one compiled pass: the same step in NumPy (a zero table, a fancy-index assignment, three
         column copies) took 9 ms of the 160k BEV step's backward, and in torch its parallel ops
