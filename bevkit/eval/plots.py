@@ -306,10 +306,13 @@ def _iou_axis_label(rows: ChartRows) -> str:
 
 
 def _task_label(task: str) -> str:
+    """A chart's name for a task, with the visibility setting its bars show (map layers have none)."""
     if task.startswith("pon/"):
         return task[len("pon/") :].replace("_", " ")
+    if task in MAP_TASKS:
+        return task
     vis = headline_visibility(task)
-    return task if task in MAP_TASKS or vis == 1 else f"{task} (vis>={vis})"
+    return f"{task} (no filter)" if vis == 1 else f"{task} (vis>={vis})"
 
 
 def _row_results(row_results: dict | list[dict]) -> list[dict]:

@@ -69,3 +69,14 @@ def test_a_single_run_per_row_has_no_error_bars_and_no_seed_note():
 def test_the_latency_chart_accepts_rows_of_seeds(tmp_path):
     path = plot_iou_vs_latency(list(SEEDS.items()), ["vehicle", "lane"], tmp_path / "iou_vs_latency.png")
     assert path.is_file() and path.stat().st_size > 0
+
+
+def test_each_task_is_named_with_the_visibility_its_bars_show():
+    # vehicle bars are the no-filter column (min_vis=1), pedestrian bars vis>=2, lanes have none
+    fig = iou_bars_figure(list(SEEDS.items()), ["vehicle", "pedestrian", "lane"])
+    (ax,) = fig.axes
+    assert [t.get_text() for t in ax.get_xticklabels()] == [
+        "vehicle (no filter)",
+        "pedestrian (vis>=2)",
+        "lane",
+    ]
