@@ -76,9 +76,8 @@ def run_kernels(module, binned, grad_images, clock):
     packed, table, offsets, ids, t_final, n_walked = binned
     forward, backward = module._compiled()[2:4]
     feats = table[0]
-    H, W = t_final.shape
-    images = tuple(prefaulted(shape, feats.dtype) for shape in ((H, W, feats.shape[1]), (H, W), (H, W)))
-    t_out, walked = prefaulted((H, W), np.float64), prefaulted((H, W), np.int64)
+    images = tuple(prefaulted(g.shape, feats.dtype) for g in grad_images)  # each image's gradient
+    t_out, walked = prefaulted(t_final.shape, np.float64), prefaulted(t_final.shape, np.int64)
     n = workers()
     grads = (
         prefaulted((n, packed.shape[0], 6), np.float64),
@@ -106,11 +105,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     clock = time.process_time if args.threads == 1 else time.perf_counter
     binned = captured_inputs(args.scene)
-    H, W = binned[4].shape
+    (H, W), feats = binned[4].shape, binned[1][0]
     rng = np.random.default_rng(0)
-    dtype = binned[1][0].dtype
     grad_images = tuple(
-        rng.standard_normal(shape).astype(dtype) for shape in ((H, W, binned[1][0].shape[1]), (H, W), (H, W))
+        rng.standard_normal(shape).astype(feats.dtype) for shape in ((H, W, feats.shape[1]), (H, W), (H, W))
     )
     modules = [load_version(path, i) for i, path in enumerate(args.versions)]
     first = [run_kernels(m, binned, grad_images, clock) for m in modules]  # compiles
