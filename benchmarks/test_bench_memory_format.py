@@ -1,7 +1,7 @@
 """A CPU training step of the CPU-preset models in the default and the channels-last memory layout.
 
-bevkit trains in the default (contiguous) layout. Channels-last makes the convolutions of an
-LSS step about 1.3x faster on the 2-core AMD dev machine, but torch 2.14.1's CPU backward of a
+bevkit trains in the default (contiguous) layout. Channels-last makes an LSS step about 1.2x
+faster on the 2-core AMD dev machine (and Simple-BEV's slower), but torch 2.14.1's CPU backward of a
 strided 1x1 convolution on a channels-last input with fewer than 16 channels corrupts the heap
 (docs/training.md, "Where a CPU step goes"), so the layout is not adopted. This benchmark keeps
 the gain measurable for the torch version that fixes it.
