@@ -25,11 +25,19 @@ one step per epoch, on a fast machine as on a slow one. The run gets
 ``train.budget=time=<M>min`` (so its run key differs from an equal-steps run of the same
 length); the timing is kept in ``<results_dir>/budget/`` and reused by later compares on the
 same machine (a grid completed in pieces keeps its steps and run keys), and recorded in every
-result under ``budget``. A machine's speed drifts between sessions (by about 15 % on the AMD dev
-machine), so rows timed on different days get unequal minutes: ``--retime`` times every row of
-one compare again, in that sitting, and replaces the kept timings (their runs then get new
-steps and run keys; the results already written keep theirs). Validation, checkpoint writing
-and data-loader start-up per epoch are outside the budget.
+result under ``budget``. A machine's speed drifts between sessions (the AMD dev machine's 2048^3 fp32
+matmul took 170 ms one hour and 73 ms two hours later), so rows timed on different days
+get unequal minutes: ``--retime`` times every row of one compare again, in that sitting, and
+replaces the kept timings (their runs then get new steps and run keys; the results already
+written keep theirs). Validation, checkpoint writing and data-loader start-up per epoch are
+outside the budget.
+
+Since a kept timing is keyed by the machine's name, not its speed, it keeps the machine's
+reference benchmark beside it (:func:`bevkit.eval.cost.reference_matmul`). Where the benchmark
+now differs from the kept one by more than :data:`~bevkit.eval.cost.SPEED_DRIFT` either way,
+compare says so once per warm-up and names ``--retime``. Every result's ``budget`` records the
+warm-up's reference (``timing_reference``) and, for a run compare trained, ``training``: its
+steps, this process's minutes and the reference before and after them.
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from bevkit.config import build_config, config_to_dict, select_device
+from bevkit.eval.cost import SPEED_DRIFT
 from bevkit.io import write_json_atomic
 
 from .grid import CompareError, RunSpec
@@ -55,6 +64,7 @@ __all__ = [
     "check_budget_options",
     "fill_minutes",
     "parse_budget",
+    "speed_drift_warning",
     "steps_per_epoch_for",
     "time_budget_specs",
 ]
@@ -211,7 +221,7 @@ def _timing(
     ``retimed`` (a set, for ``--retime``) a kept timing is measured again, once per config: the
     names measured so far are added to the set.
     """
-    from bevkit.eval.cost import device_name
+    from bevkit.eval.cost import device_name, reference_matmul, reference_text
     from bevkit.eval.results import run_key, utc_now
 
     overrides = [o for o in spec.overrides if not o.startswith("train.seed=")]
@@ -224,10 +234,52 @@ def _timing(
         return json.loads(path.read_text()), name
     if retimed is not None:
         retimed.add(name)
-    log(f"bevkit compare: {spec.label} {h}x{w}: timing a warm-up for the time budget")
-    record = {"machine": machine, **_time_warmup(overrides, runs_dir, log), "created": utc_now()}
+    reference = reference_matmul(select_device(cfg.train.device))
+    log(
+        f"bevkit compare: {spec.label} {h}x{w}: timing a warm-up for the time budget "
+        f"(machine speed: {reference_text(reference)})"
+    )
+    record = {
+        "machine": machine,
+        **_time_warmup(overrides, runs_dir, log),
+        "reference": reference,
+        "created": utc_now(),
+    }
     write_json_atomic(path, record)
     return record, name
+
+
+class _ReferenceNow:
+    """The machine's reference benchmark, measured on first use and then kept (one per compare)."""
+
+    def __init__(self):
+        self._reference = None
+
+    def __call__(self) -> dict:
+        if self._reference is None:
+            from bevkit.eval.cost import reference_matmul
+
+            self._reference = reference_matmul()
+        return self._reference
+
+
+def speed_drift_warning(label: str, minutes: float, timed: dict | None, now: dict) -> str | None:
+    """One line when the machine's reference benchmark differs from the kept warm-up's by more
+    than :data:`~bevkit.eval.cost.SPEED_DRIFT` either way (the runs keep the warm-up's steps, so
+    their minutes scale with the drift); None within it, or for a warm-up timed before references
+    were recorded."""
+    if not timed or timed.get("benchmark") != now.get("benchmark"):
+        return None
+    ratio = now["best_ms"] / timed["best_ms"]
+    if 1.0 / SPEED_DRIFT <= ratio <= SPEED_DRIFT:
+        return None
+    pace = f"{ratio:.1f}x slower" if ratio > 1 else f"{1 / ratio:.1f}x faster"
+    return (
+        f"bevkit compare: {label}: the {now['benchmark']} takes {now['best_ms']:.0f} ms now against "
+        f"{timed['best_ms']:.0f} ms when its warm-up was timed ({pace}): its runs keep the warm-up's "
+        f"steps and will take about {minutes * ratio:.0f} min instead of {minutes:g}; "
+        "--retime times them again on the machine as it is"
+    )
 
 
 def time_budget_specs(
@@ -240,8 +292,14 @@ def time_budget_specs(
     log = log or logger.info
     out, said = [], set()
     retimed = set() if retime else None
+    now, checked = _ReferenceNow(), set()
     for spec in specs:
         timing, name = _timing(spec, Path(results_dir), Path(runs_dir), log, retimed)
+        if timing.get("reference") and name not in checked:  # once per kept warm-up
+            checked.add(name)
+            warning = speed_drift_warning(spec.label, budget.minutes, timing["reference"], now())
+            if warning:
+                log(warning)
         per_step = timing["seconds_per_step"]
         steps, scale = fill_minutes(
             budget.minutes, per_step, timing["stage_epochs"], timing["natural_steps_per_epoch"]
@@ -270,6 +328,7 @@ def time_budget_specs(
             "warmup": timing["warmup"],
             "estimated_minutes": round(steps * sum(epochs[s] * per_step[s] for s in epochs) / 60.0, 3),
             "timing": name,
+            "timing_reference": timing.get("reference"),
         }
         extra = [f"train.budget={budget.setting}", f"train.max_steps_per_epoch={steps}"]
         if scale > 1:  # left out at 1, so runs that fit keep the run keys they had before scaling existed

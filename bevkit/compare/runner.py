@@ -20,7 +20,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bevkit.config import PON_TASK, SETTINGS, build_config, build_dataset, config_to_dict, resolve_data_root
+from bevkit.config import (
+    PON_TASK,
+    SETTINGS,
+    build_config,
+    build_dataset,
+    config_to_dict,
+    resolve_data_root,
+    select_device,
+)
 from bevkit.data.pon import TABLE_CLASSES
 from bevkit.eval.checkpoint import read_checkpoint
 from bevkit.eval.reported import load_reported
@@ -233,6 +241,33 @@ def _skip_reason(spec: RunSpec, done: list[GridRun]) -> str | None:
     return f"not run: it would equal {full.spec.label}, whose {note_key} is {state}; {hint}"
 
 
+def _train(spec: RunSpec, run_dir: Path, retrain: bool, name: str, say) -> dict:
+    """Train (or resume) ``spec``'s run; its steps, this process's minutes and the machine's
+    reference benchmark before and after them (a run's minutes mean little without its speed)."""
+    from bevkit.eval.cost import reference_matmul, reference_text
+    from bevkit.train.trainer import Trainer  # compare trains only a run that has no result
+
+    # A finished run resumes to a no-op, a partial one resumes where it stopped.
+    overrides = [*spec.overrides, f"train.out_dir={run_dir}", "train.progress=false"]
+    cfg = build_config(overrides + (["train.resume=never"] if retrain else []))
+    say(f"bevkit compare: {name}: training in {run_dir}")
+    device = select_device(cfg.train.device)
+    before = reference_matmul(device)
+    trained = Trainer(cfg, log=say).fit()
+    after = reference_matmul(device)
+    minutes = trained.seconds / 60.0
+    say(
+        f"bevkit compare: {name}: {trained.steps} steps, {minutes:.1f} min in this process; machine "
+        f"speed before and after: {reference_text(before)}, {reference_text(after)}"
+    )
+    return {
+        "steps": int(trained.steps),
+        "minutes": round(minutes, 2),
+        "reference_before": before,
+        "reference_after": after,
+    }
+
+
 def _run_one(spec: RunSpec, cfg, run_dir: Path, name: str, grid: _Grid) -> GridRun:
     from bevkit.eval.evaluate import evaluate_checkpoint
 
@@ -254,17 +289,12 @@ def _run_one(spec: RunSpec, cfg, run_dir: Path, name: str, grid: _Grid) -> GridR
         say(f"bevkit compare: {name}: {grid.threshold_rule} from the fixed-rule result of the run, {path}")
         return GridRun(spec, derived, path, "derived")
     ckpt = _checkpoint_file(run_dir, spec.checkpoint)
-    action = "evaluated"
+    action, budget = "evaluated", spec.budget
     if retrain or spec.checkpoint == "final" or not _finished(ckpt, spec.checkpoint):
-        from bevkit.train.trainer import Trainer  # compare trains only a run that has no result
-
-        # A finished run resumes to a no-op, a partial one resumes where it stopped.
-        overrides = [*spec.overrides, f"train.out_dir={run_dir}", "train.progress=false"]
-        cfg = build_config(overrides + (["train.resume=never"] if retrain else []))
         before = _step(run_dir)
-        say(f"bevkit compare: {name}: training in {run_dir}")
-        trained = Trainer(cfg, log=say).fit()
-        action = "trained" if retrain or trained.steps != before else "evaluated"
+        training = _train(spec, run_dir, retrain, name, say)
+        if retrain or training["steps"] != before:
+            action, budget = "trained", {**(spec.budget or {}), "training": training}
     if not _finished(ckpt, spec.checkpoint):
         raise CompareError(
             f"run {run_dir} ended without a finished {spec.checkpoint!r} checkpoint at {ckpt}; "
@@ -275,7 +305,7 @@ def _run_one(spec: RunSpec, cfg, run_dir: Path, name: str, grid: _Grid) -> GridR
         ckpt,
         results_dir=grid.results_dir,
         threshold_rule=grid.threshold_rule,
-        budget=spec.budget,
+        budget=budget,
         progress=False,
         log=say,
         **grid.eval_kwargs,

@@ -25,7 +25,17 @@ from bevkit.geometry import Cameras
 
 from .checkpoint import EvalError
 
-__all__ = ["count_parameters", "device_name", "machine_info", "measure_latency", "measure_peak_memory"]
+__all__ = [
+    "REFERENCE_BENCHMARK",
+    "SPEED_DRIFT",
+    "count_parameters",
+    "device_name",
+    "machine_info",
+    "measure_latency",
+    "measure_peak_memory",
+    "reference_matmul",
+    "reference_text",
+]
 
 _PROBE_TIMEOUT_S = 900
 
@@ -61,6 +71,53 @@ def machine_info(device=None) -> dict:
         "gpu": gpu,
         "cuda": torch.version.cuda if gpu else None,
     }
+
+
+REFERENCE_BENCHMARK = "2048^3 fp32 matmul"
+#: Two speeds of one machine more than this factor apart (by their reference benchmark) do not
+#: compare: a kept time-budget warm-up is then said to be stale, a table's latencies not comparable.
+SPEED_DRIFT = 1.5
+
+
+def reference_matmul(device=None, *, size: int = 2048, repeats: int = 5) -> dict:
+    """The machine's reference benchmark now: the best of ``repeats`` ``size``-cubed fp32 matmuls.
+
+    The same VM type runs 2048^3 matmuls at 100 to 300 GFLOP/s from one day to the next, and a
+    latency or a training time means little without it: bevkit records it beside every such
+    figure (each result's ``machine.reference``, a time budget's warm-up) so a reader compares
+    speeds only at similar references. About ``(repeats + 1) x`` 75 ms on a 2-core AMD EPYC at
+    2 threads. Returns ``{"benchmark", "best_ms", "median_ms", "gflops", "threads", "device"}``.
+    """
+    device = torch.device(device or "cpu")
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    times = []
+    with torch.inference_mode():
+        for _ in range(repeats + 1):
+            _sync(device)
+            t0 = time.perf_counter()
+            a @ b
+            _sync(device)
+            times.append((time.perf_counter() - t0) * 1000.0)
+    times = times[1:]  # the first is a warm-up (allocation, kernel selection)
+    best = min(times)
+    return {
+        "benchmark": REFERENCE_BENCHMARK if size == 2048 else f"{size}^3 fp32 matmul",
+        "best_ms": round(best, 3),
+        "median_ms": round(statistics.median(times), 3),
+        "gflops": round(2.0 * size**3 / (best / 1000.0) / 1e9, 1),
+        "threads": torch.get_num_threads(),
+        "device": device_name(device),
+    }
+
+
+def reference_text(reference: dict | None) -> str:
+    """``"2048^3 fp32 matmul 73.5 ms (234 GFLOP/s)"``, or ``"not recorded"``."""
+    if not reference:
+        return "not recorded"
+    gflops = reference["gflops"]
+    rate = f"{gflops:.0f}" if gflops >= 10 else f"{gflops:.2g}"
+    return f"{reference['benchmark']} {reference['best_ms']:.1f} ms ({rate} GFLOP/s)"
 
 
 def device_name(device: torch.device) -> str:

@@ -14,7 +14,9 @@ A result holds (see :mod:`bevkit.eval.results`):
   of ``runs`` forward passes after ``warmup`` untimed ones, on the named device
   (:func:`bevkit.eval.cost.measure_latency`);
 - peak memory of one batch-1 forward pass (:func:`bevkit.eval.cost.measure_peak_memory`);
-- the protocol, the config, the code version, the dataset identity and the machine;
+- the protocol, the config, the code version, the dataset identity and the machine, with its
+  reference benchmark (a 2048^3 fp32 matmul, :func:`bevkit.eval.cost.reference_matmul`) measured
+  right after the latency;
 - the threshold rule of the reported IoU (``fixed`` 0.5 or ``best-val``, see
   :data:`bevkit.eval.results.THRESHOLD_RULES`) and the budget that set the run's length.
 """
@@ -45,7 +47,14 @@ from bevkit.data.pon_dataset import collate_pon
 from bevkit.data.protocol import Protocol
 
 from .checkpoint import EvalError, config_from_checkpoint, read_checkpoint, split_checkpoint_override
-from .cost import count_parameters, device_name, machine_info, measure_latency, measure_peak_memory
+from .cost import (
+    count_parameters,
+    device_name,
+    machine_info,
+    measure_latency,
+    measure_peak_memory,
+    reference_matmul,
+)
 from .metrics import BEVIoU, MultiClassIoU, threshold_key
 from .plots import save_preview
 from .results import (
@@ -420,7 +429,8 @@ def _result(run: _Run, metrics: dict, thresholds, cost: dict, dataset: dict) -> 
         "checkpoint": _checkpoint_record(run),
         "code_version": code_version(),
         "dataset": dataset,
-        "machine": machine_info(run.device),
+        # The machine's speed when its latency was measured: the same VM type differs up to 3x.
+        "machine": {**machine_info(run.device), "reference": reference_matmul(run.device)},
     }
 
 

@@ -19,10 +19,12 @@ and read by tables and ``compare``. It is a plain JSON object (schema ``bevkit.r
       "config": {"settings": {...config_to_dict()}, "fingerprint": "...", "run_key": "..."},
       "checkpoint": {"path", "stage", "step", "tag", "training_protocol"},
       "threshold_rule": {"name": "fixed", "candidates": [0.5], "text": "..."},  # and iou[..]["rule"]
-      "budget": {"setting": "steps", "steps": 600},   # or "time=30min" with seconds per step, warm-up
+      "budget": {"setting": "steps", "steps": 600,    # or "time=30min" with seconds per step, warm-up
+                 "training": {"steps", "minutes", "reference_before", "reference_after"}},
       "code_version": "v0.1.0-3-gabc1234-dirty" or "0.1.0",
       "dataset": {...dataset.identity()},
-      "machine": {"platform", "python", "cpu_count", "torch", "threads", "gpu"},
+      "machine": {"platform", "python", "cpu_count", "torch", "threads", "gpu",
+                  "reference": {"benchmark": "2048^3 fp32 matmul", "best_ms", "gflops", ...}},
       "created": "2025-01-01T12:00:00+00:00"
     }
 

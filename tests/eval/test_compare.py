@@ -389,10 +389,18 @@ def test_seeds_are_runs_of_their_own_and_complete_a_grid_in_pieces(setup, tmp_pa
 def test_a_result_records_its_rule_budget_and_lss_reach_is_noted(setup):
     _, first, _ = setup
     result = first.runs[0].result
-    assert result["threshold_rule"]["name"] == "fixed" and result["budget"] == {
+    budget = result["budget"]
+    assert result["threshold_rule"]["name"] == "fixed" and {k: budget[k] for k in ("setting", "steps")} == {
         "setting": "steps",
         "steps": 1,
     }
+    # Compare trained the run: its steps, minutes and the machine's speed before and after them.
+    training = budget["training"]
+    assert training["steps"] == 1 and training["minutes"] >= 0
+    for when in ("reference_before", "reference_after"):
+        assert training[when]["benchmark"] == "2048^3 fp32 matmul" and training[when]["best_ms"] > 0
+    assert result["machine"]["reference"]["benchmark"] == "2048^3 fp32 matmul"
+    assert "machine speed (2048^3 fp32 matmul, best of 5): at evaluation lss " in first.terminal
     entry = result["iou"]["vehicle"]["min_vis=1"]
     assert entry["rule"] == {"threshold": 0.5, "iou": entry["iou@0.5"]}
     assert "equal steps (1)" in first.tables[0].title and "threshold: fixed 0.5" in first.tables[0].title
@@ -442,6 +450,7 @@ def test_a_time_budget_times_a_real_warm_up_once(tiny_world, tmp_path, monkeypat
     # 6 batches in the epoch: the first 4 warm up, the 2 after them are timed.
     assert timing["warmup"] == {"steps": 4, "timed_steps": 2, "per": "stage"}
     assert timing["stage_epochs"] == {"train": 4} and timing["natural_steps_per_epoch"] == 6  # 6 samples
+    assert timing["reference"]["benchmark"] == "2048^3 fp32 matmul" and timing["reference"]["best_ms"] > 0
     per_step = timing["seconds_per_step"]["train"]
     assert per_step > 0 and list((tmp_path / "runs").iterdir()) == []  # the scratch run is gone
     # 10 min over 4 epochs of one stage, at most an epoch's 6 batches, more epochs if they hold
@@ -453,6 +462,7 @@ def test_a_time_budget_times_a_real_warm_up_once(tiny_world, tmp_path, monkeypat
     assert timed.budget["seconds_per_step"] == {"train": per_step} and timed.budget["timing"] == (
         f"budget/{file.name}"
     )
+    assert timed.budget["timing_reference"] == timing["reference"]
     # A later compare on this machine reads the timing: same steps, same run keys.
     monkeypatch.setattr(budget_module, "_time_warmup", lambda *a: pytest.fail("timed again"))
     (again,) = budget_module.time_budget_specs(

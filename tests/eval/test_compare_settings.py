@@ -17,6 +17,7 @@ from bevkit.compare.budget import (
     check_budget_options,
     fill_minutes,
     parse_budget,
+    speed_drift_warning,
     steps_per_epoch_for,
     time_budget_specs,
 )
@@ -351,6 +352,74 @@ def test_a_time_budget_sets_and_records_the_steps_per_epoch(monkeypatch, tmp_pat
 
 
 # ----------------------------------------------------------------------------- LSS's reach
+def ref(ms: float) -> dict:
+    """A reference benchmark record of ``ms`` milliseconds."""
+    return {"benchmark": "2048^3 fp32 matmul", "best_ms": ms, "gflops": round(2 * 2048**3 / ms / 1e6, 1)}
+
+
+def test_a_kept_warm_up_on_a_machine_of_another_speed_is_said_to_be_stale():
+    slower = speed_drift_warning("lss", 10, ref(74.0), ref(160.0))
+    assert "160 ms now against 74 ms" in slower and "(2.2x slower)" in slower
+    assert "about 22 min instead of 10" in slower and "--retime" in slower
+    assert "(1.9x faster)" in speed_drift_warning("lss", 10, ref(74.0), ref(39.0))
+    assert speed_drift_warning("lss", 10, ref(74.0), ref(110.0)) is None  # 1.49x: within the drift
+    assert speed_drift_warning("lss", 10, ref(74.0), ref(50.0)) is None
+    assert speed_drift_warning("lss", 10, None, ref(160.0)) is None  # timed before references existed
+
+
+def test_compare_warns_once_per_kept_warm_up_and_records_its_reference(monkeypatch, tmp_path):
+    from bevkit.compare import budget as budget_module
+
+    timing = {
+        "machine": "cpu (Test CPU)",
+        "seconds_per_step": {"train": 1.0},
+        "stage_epochs": {"train": 4},
+        "natural_steps_per_epoch": 90,
+        "warmup": {"steps": 4, "timed_steps": 5, "per": "stage"},
+        "reference": ref(74.0),
+    }
+    monkeypatch.setattr(budget_module, "_timing", lambda spec, *a: (timing, "budget/x.json"))
+    monkeypatch.setattr("bevkit.eval.cost.reference_matmul", lambda *a, **k: ref(160.0))
+    said = []
+    specs = build_grid("vehicle", ["lss"], "224x480", seeds=2)  # two seeds share one warm-up
+    timed = time_budget_specs(specs, Budget(1.0), tmp_path, tmp_path, log=said.append)
+    assert [m for m in said if "slower" in m] == [speed_drift_warning("lss", 1.0, ref(74.0), ref(160.0))]
+    assert [t.budget["timing_reference"] for t in timed] == [ref(74.0)] * 2
+
+
+def result_with_speeds(transform: str, evaluated_ms: float, trained_ms=(), warmup_ms=None, seed=0) -> dict:
+    budget = {"setting": "steps", "steps": 600}
+    if trained_ms:
+        budget["training"] = {"reference_before": ref(trained_ms[0]), "reference_after": ref(trained_ms[1])}
+    if warmup_ms:
+        budget["timing_reference"] = ref(warmup_ms)
+    result = make_result(transform, budget=budget, seed=seed)
+    result["machine"] = {"reference": ref(evaluated_ms)}
+    return result
+
+
+def test_the_table_names_the_machine_speed_of_every_row_and_when_latencies_do_not_compare():
+    table = vehicle_table(
+        {
+            "lss": [
+                result_with_speeds("lss", 72.4, (73.0, 90.0), 74.0),
+                result_with_speeds("lss", 80.6, seed=1),
+            ],
+            "simplebev": [result_with_speeds("simplebev", 75.2, (160.0, 75.0))],
+        }
+    )
+    (line,) = [n for n in table.notes if n.startswith("machine speed")]
+    assert line == (
+        "machine speed (2048^3 fp32 matmul, best of 5): at evaluation lss 72-81 ms, simplebev 75 ms; "
+        "in training 73-160 ms; at the time budget's warm-ups 74 ms"
+    )
+    slow = vehicle_table(
+        {"lss": [result_with_speeds("lss", 72.0)], "cvt": [result_with_speeds("cvt", 110.0)]}
+    )
+    assert slow.notes[-1].endswith("; latencies measured more than 1.5x apart in speed do not compare")
+    assert not [n for n in vehicle_table({"lss": [make_result()]}).notes if n.startswith("machine speed")]
+
+
 def test_lss_reach_equals_a_brute_force_count_on_one_known_camera():
     from bevkit.transforms.lss import LSSConfig, LSSTransform, frustum_reach
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from bevkit.config.schema import nest_model_section
 from bevkit.data.protocol import MAP_TASKS
 
+from ..cost import SPEED_DRIFT
 from ..reported import ReportedResult, load_reported, select_reported
 from ..results import result_budget, visibility_key
 from .model import (
@@ -208,6 +209,41 @@ def _time_budget_notes(sources: list[RowSource]) -> list[str]:
     return out
 
 
+def _ms_range(values: list[float]) -> str:
+    low, high = min(values), max(values)
+    return f"{low:.0f} ms" if round(low) == round(high) else f"{low:.0f}-{high:.0f} ms"
+
+
+def _reference_notes(sources: list[RowSource]) -> list[str]:
+    """The machine's reference benchmark where the results recorded it: per row at evaluation
+    (the latency column's), and over the table in training and at the time budget's warm-ups."""
+    evaluated: dict[str, list[float]] = {}
+    training, warmups, benchmark = [], [], None
+    for src in sources:
+        for r in src.results:
+            ref = _get(r, ("machine", "reference"))
+            if ref:
+                evaluated.setdefault(src.label, []).append(ref["best_ms"])
+                benchmark = ref["benchmark"]
+            b = result_budget(r)
+            trained = b.get("training") or {}
+            for when in ("reference_before", "reference_after"):
+                if trained.get(when):
+                    training.append(trained[when]["best_ms"])
+            if b.get("timing_reference"):
+                warmups.append(b["timing_reference"]["best_ms"])
+    if not evaluated:
+        return []
+    rows = ", ".join(f"{label} {_ms_range(ms)}" for label, ms in evaluated.items())
+    line = f"machine speed ({benchmark}, best of 5): at evaluation {rows}"
+    line += f"; in training {_ms_range(training)}" if training else ""
+    line += f"; at the time budget's warm-ups {_ms_range(warmups)}" if warmups else ""
+    every = [ms for values in evaluated.values() for ms in values]
+    if max(every) > SPEED_DRIFT * min(every):
+        line += f"; latencies measured more than {SPEED_DRIFT:g}x apart in speed do not compare"
+    return [line]
+
+
 def _seeds_note(rows: list[Row]) -> tuple[int, list[str]]:
     """The usual number of seeds per cell and, where cells hold several, the line that says so."""
     ns = [c.n for row in rows for c in row.cells.values() if c.value is not None and c.n > 1]
@@ -264,7 +300,12 @@ def _finish(
         ]
         table.reported_label = _REPORTED_LABEL
     table.common_n, seeds = _seeds_note(table.rows)
-    setup = [*_setup_notes(sources), *_init_notes(sources), *_time_budget_notes(sources)]
+    setup = [
+        *_setup_notes(sources),
+        *_init_notes(sources),
+        *_time_budget_notes(sources),
+        *_reference_notes(sources),
+    ]
     table.notes = [BEST_RULE, *seeds, *notes.lines(hint), *setup]
     if table.reported_rows:
         table.notes += _reported_notes(results)
