@@ -412,7 +412,13 @@ def _preview_rows(runs: list[GridRun], size) -> list[tuple[str, dict]]:
 def _write_pictures(
     files: dict, out_dir: Path, runs: list[GridRun], tasks, size, max_samples: int, log
 ) -> None:
-    from bevkit.eval.plots import plot_class_predictions, plot_iou_bars, plot_iou_vs_latency, plot_predictions
+    from bevkit.eval.plots import (
+        plot_class_predictions,
+        plot_iou_bars,
+        plot_iou_vs_latency,
+        plot_predictions,
+        plot_reliability,
+    )
 
     # Every seed's result per row label, in the grid's order: the charts draw mean ± std as the tables do.
     by_label: dict[str, list[dict]] = {}
@@ -428,6 +434,8 @@ def _write_pictures(
         title = f"IoU per task at {size[0]}x{size[1]}"
         files["iou_bars.png"] = plot_iou_bars(rows, tasks, out_dir / "iou_bars.png", title=title)
         files["iou_vs_latency.png"] = plot_iou_vs_latency(rows, tasks, out_dir / "iou_vs_latency.png")
+        if any(r.get("calibration") for _, results in rows for r in results):  # none before 2026-12-24
+            files["reliability.png"] = plot_reliability(rows, tasks, out_dir / "reliability.png")
     previews = _preview_rows(runs, size)
     plot = plot_class_predictions if list(tasks) == [PON_TASK] else plot_predictions
     if previews:

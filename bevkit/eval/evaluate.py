@@ -46,6 +46,7 @@ from bevkit.data.pon import PON_CLASSES
 from bevkit.data.pon_dataset import collate_pon
 from bevkit.data.protocol import Protocol
 
+from .calibration import BEVCalibration
 from .checkpoint import EvalError, config_from_checkpoint, read_checkpoint, split_checkpoint_override
 from .cost import (
     count_parameters,
@@ -275,19 +276,26 @@ def _val_loader(cfg: RunConfig, dataset):
     )
 
 
-def _accumulate(run: _Run, dataset, thresholds, preview: _Preview, progress: bool) -> dict[int, BEVIoU]:
-    """One pass over the split: a metric per visibility setting, and the preview samples."""
+def _accumulate(
+    run: _Run, dataset, thresholds, preview: _Preview, progress: bool
+) -> dict[int, tuple[BEVIoU, BEVCalibration]]:
+    """One pass over the split: the IoU and the reliability bins per visibility setting, and the
+    preview samples."""
     cfg, tasks = run.cfg, run.cfg.tasks
     visibilities = sorted({1, 2, int(cfg.data.protocol.min_visibility)})
-    metrics = {v: BEVIoU(tasks, thresholds=thresholds).to(run.device) for v in visibilities}
+    metrics = {
+        v: (BEVIoU(tasks, thresholds=thresholds).to(run.device), BEVCalibration(tasks).to(run.device))
+        for v in visibilities
+    }
     with _progress(cfg, dataset, progress) as bar, torch.inference_mode():
         for batch in _val_loader(cfg, dataset):
             batch = batch.to(run.device)
             out = run.model(batch)
             preds = {t: {"seg": out.preds[t]["seg"].float()} for t in tasks}
             targets = {t: batch.targets[t] for t in tasks}
-            for v, metric in metrics.items():
-                metric.update(preds, targets, min_visibility=v)
+            for v, pair in metrics.items():
+                for metric in pair:
+                    metric.update(preds, targets, min_visibility=v)
             preview.add(batch, preds)
             bar.update(batch.batch_size)
     return metrics
@@ -340,11 +348,11 @@ def _iou_or_none(c: dict) -> float | None:
     return c["tp"] / union if union > 0 else None
 
 
-def _iou_entries(metrics: dict[int, BEVIoU], tasks) -> tuple[dict, dict]:
+def _iou_entries(metrics: dict[int, tuple[BEVIoU, BEVCalibration]], tasks) -> tuple[dict, dict]:
     """``iou[task]["min_vis=V"]`` (headline entries and every threshold) and the TP/FP/FN counts."""
     iou = {t: {} for t in tasks}
     counts = {t: {} for t in tasks}
-    for v, metric in metrics.items():
+    for v, (metric, _) in metrics.items():
         values, tallies = metric.compute(), metric.counts()
         for t in tasks:
             entry = {k: values[t][k] for k in ("iou@0.5", "iou@0.4", "iou_best", "best_threshold")}
@@ -352,6 +360,15 @@ def _iou_entries(metrics: dict[int, BEVIoU], tasks) -> tuple[dict, dict]:
             iou[t][visibility_key(v)] = entry
             counts[t][visibility_key(v)] = tallies[t]
     return iou, counts
+
+
+def _calibration_entries(metrics: dict[int, tuple[BEVIoU, BEVCalibration]], tasks) -> dict:
+    """``calibration[task]["min_vis=V"]``: the reliability bins (:mod:`bevkit.eval.calibration`)."""
+    out = {t: {} for t in tasks}
+    for v, (_, bins) in metrics.items():
+        for t, summary in bins.compute().items():
+            out[t][visibility_key(v)] = summary
+    return out
 
 
 def _measure_cost(run: _Run, sample: dict, warmup: int, runs: int, measure_memory: bool, log) -> dict:
@@ -407,6 +424,8 @@ def _result(run: _Run, metrics: dict, thresholds, cost: dict, dataset: dict) -> 
     cfg = run.cfg
     pon = cfg.setting == "pon"
     iou, counts = _class_entries(metrics) if pon else _iou_entries(metrics, cfg.tasks)
+    # Reliability bins of the BEV tasks (none in PON's setting, whose classes share one head).
+    calibration = {} if pon else {"calibration": _calibration_entries(metrics, cfg.tasks)}
     protocol = cfg.data.protocol
     return {
         "schema": RESULT_SCHEMA,
@@ -415,6 +434,7 @@ def _result(run: _Run, metrics: dict, thresholds, cost: dict, dataset: dict) -> 
         "tasks": list(iou) if pon else list(cfg.tasks),
         "iou": iou,
         "counts": counts,
+        **calibration,
         "thresholds": list(thresholds),
         "input_size": list(protocol.input_size),
         **cost,

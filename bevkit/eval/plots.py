@@ -21,6 +21,7 @@ from bevkit.data.visualize import CAMERA_LAYOUT, TASK_COLORS, bev_overlay
 from bevkit.geometry import BEVGrid
 from bevkit.io import atomic_write
 
+from .calibration import pool_calibration
 from .results import entry_key, threshold_rule_of
 from .tables.model import mean_std
 
@@ -33,6 +34,8 @@ __all__ = [
     "plot_iou_bars",
     "iou_bars_figure",
     "plot_iou_vs_latency",
+    "plot_reliability",
+    "reliability_figure",
     "seed_iou",
     "headline_visibility",
 ]
@@ -420,6 +423,79 @@ def plot_iou_vs_latency(rows: ChartRows, tasks, out_path: str | Path, *, title: 
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return _save_figure(fig, out_path)
+
+
+# Bins with fewer cells are left out of a reliability curve: their positive rate is noise.
+_MIN_BIN_CELLS = 50
+
+
+def _pooled_bins(results: dict | list[dict], task: str) -> dict | None:
+    """A row's reliability bins for ``task`` at its headline visibility, summed over its seeds."""
+    key = entry_key(task, headline_visibility(task))
+    entries = [(r.get("calibration") or {}).get(task, {}).get(key) for r in _row_results(results)]
+    entries = [e for e in entries if e]
+    return pool_calibration(entries) if entries else None
+
+
+def plot_reliability(rows: ChartRows, tasks, out_path: str | Path, *, title: str = "") -> Path:
+    """Reliability curves per task; see :func:`reliability_figure`."""
+    return _save_figure(reliability_figure(rows, tasks, title=title), out_path)
+
+
+def reliability_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
+    """One panel per task: each row's positive rate against its mean probability, per probability
+    bin (``result["calibration"]``, the seeds' bins summed), over the diagonal of a calibrated head.
+
+    A curve above the diagonal is under-confident: its cells are positive more often than it
+    says, which IoU at the fixed 0.5 punishes. The legend gives the ECE and the share of the
+    positive cells predicted at 0.5 or above (the recall at the headline threshold).
+    """
+    tasks = list(tasks)
+    if not rows or not tasks:
+        raise ValueError("plot_reliability needs at least one row and one task")
+    fig = Figure(figsize=(0.6 + 3.4 * len(tasks), 3.9), dpi=100)
+    colors = _row_colors(len(rows))
+    for j, task in enumerate(tasks):
+        ax = fig.add_subplot(1, len(tasks), j + 1)
+        ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=0.8)
+        for k, (label, results) in enumerate(rows):
+            bins = _pooled_bins(results, task)
+            if bins is None:
+                continue
+            kept = [
+                (s / n, p / n)
+                for n, p, s in zip(bins["cells"], bins["positives"], bins["prob_sum"], strict=True)
+                if n >= _MIN_BIN_CELLS
+            ]
+            if not kept:
+                continue
+            xs, ys = zip(*kept, strict=True)
+            recall = 100.0 * bins["positives_above"]["0.5"]
+            ax.plot(
+                xs,
+                ys,
+                marker="o",
+                markersize=3,
+                color=colors[k],
+                label=f"{label}: ECE {bins['ece']:.3f}, {recall:.0f} % >= 0.5",
+            )
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1)
+        ax.set_title(_task_label(task), fontsize=9)
+        ax.set_xlabel("mean predicted probability", fontsize=8)
+        if j == 0:
+            ax.set_ylabel("share of cells positive", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, loc="upper left")
+    counts = {len(_row_results(results)) for _, results in rows}
+    pooled = f" (bins summed over {max(counts)} seeds)" if max(counts) > 1 else ""
+    fig.suptitle(
+        title or f"Reliability on the validation split{pooled}; above the diagonal = under-confident",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    return fig
 
 
 def _row_colors(n: int) -> list:

@@ -10,6 +10,7 @@ and read by tables and ``compare``. It is a plain JSON object (schema ``bevkit.r
       "iou": {task: {"min_vis=1": {"iou@0.4", "iou@0.5", "iou_best", "best_threshold"},
                      "min_vis=2": {...}}},          # fractions in [0, 1]; null for an empty class
       "counts": {task: {"min_vis=1": {"iou@0.5": {"tp", "fp", "fn"}, ...}}},
+      "calibration": {task: {"min_vis=1": {"cells", "positives", "prob_sum", "ece", ...}}},  # reliability
       "input_size": [224, 480],
       "params": 1234567, "params_by_part": {"backbone": ..., "view_transform": ..., ...},
       "latency_ms": 12.3, "latency": {"batch_size": 1, "cameras": 6, "warmup": 3, "runs": 10, ...},

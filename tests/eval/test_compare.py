@@ -72,6 +72,7 @@ def test_compare_trains_evaluates_and_renders_every_format(setup):
         "predictions.png",
         "iou_bars.png",
         "iou_vs_latency.png",
+        "reliability.png",
     ):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
         assert res.files[name] == out / name

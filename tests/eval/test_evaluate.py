@@ -160,6 +160,17 @@ def test_best_val_reports_the_best_of_three_thresholds_counted_by_hand(
         evaluate_checkpoint(ckpt, results_dir=tmp_path, threshold_rule="best-val", thresholds=(0.4, 0.5))
 
 
+def test_an_evaluation_records_bins_that_agree_with_its_iou_counts(evaluation):
+    r = load_result(evaluation.path)
+    for task in r["tasks"]:
+        for vis in ("min_vis=1", "min_vis=2"):
+            bins, counts = r["calibration"][task][vis], r["counts"][task][vis]["iou@0.5"]
+            # Every positive cell is in some bin; those at or above 0.5 are the IoU's true positives.
+            assert sum(bins["positives"]) == counts["tp"] + counts["fn"]
+            assert sum(bins["positives"][10:]) == counts["tp"]
+            assert sum(bins["cells"][10:]) == counts["tp"] + counts["fp"]
+
+
 def test_preview_holds_targets_and_probabilities(evaluation):
     p = load_preview(evaluation.path.parent / evaluation.result["preview"])
     assert len(p["sample_tokens"]) == 2 and p["images"].shape[:2] == (2, 6) and p["images"].dtype == np.uint8
