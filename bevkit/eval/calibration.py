@@ -12,6 +12,14 @@ probability per bin, the diagonal being calibrated), the expected calibration er
 and the share of the positive cells predicted above each bin edge (above 0.5: the recall at the
 headline threshold).
 
+The bins also bound what a threshold can do. :func:`edge_iou` is the IoU of thresholding at
+each bin edge (at 0.3, 0.35, ..., 0.6 the IoU the result's counts give). :func:`recalibrated_best_iou`
+is the best IoU of a head that ranks cells as this one does but says, for each bin, its positive
+rate: a calibrated head. For calibrated probabilities the IoU-optimal threshold is half the best
+F1 (Lipton, Elkan and Naryanaswamy, 2014, for F1; IoU = F1 / (2 - F1) rises with F1 on the same
+predictions, so the same threshold is best for both): well below 0.5 for any head whose best
+IoU is under 1/3, so a best threshold under 0.5 alone says nothing of miscalibration.
+
 torchmetrics' ``BinaryCalibrationError`` keeps every prediction (40 000 cells a sample here) and
 returns the ECE alone; these float64 bin sums are a few hundred numbers, summed across processes
 like :class:`~bevkit.eval.metrics.BEVIoU`'s counts, and keep the curve.
@@ -29,7 +37,7 @@ from bevkit.data.batch import TaskTargets
 
 from .metrics import BEVIoU
 
-__all__ = ["BEVCalibration", "calibration_summary", "pool_calibration"]
+__all__ = ["BEVCalibration", "calibration_summary", "edge_iou", "pool_calibration", "recalibrated_best_iou"]
 
 
 class BEVCalibration(Metric):
@@ -126,3 +134,30 @@ def pool_calibration(entries: list[dict]) -> dict:
         for key in ("cells", "positives", "prob_sum")
     ]
     return calibration_summary(*sums)
+
+
+def edge_iou(summary: dict) -> dict[str, float]:
+    """``{edge: IoU}`` of predicting positive every cell at or above each inner bin edge."""
+    bins, total_pos = summary["bins"], sum(summary["positives"])
+    out = {}
+    for b in range(1, bins):
+        tp, predicted = sum(summary["positives"][b:]), sum(summary["cells"][b:])
+        union = predicted + total_pos - tp
+        out[f"{b / bins:g}"] = tp / union if union else math.nan
+    return out
+
+
+def recalibrated_best_iou(summary: dict) -> dict:
+    """The best IoU of the bins taken in order of their positive rate, as a calibrated head would
+    threshold them: ``{"iou", "f1", "rate"}``, ``rate`` the lowest positive rate it keeps (the
+    calibrated threshold; about ``f1 / 2``). NaN values where there are no positives."""
+    total_pos = sum(summary["positives"])
+    filled = [(p / n, n, p) for n, p in zip(summary["cells"], summary["positives"], strict=True) if n]
+    best = {"iou": math.nan, "f1": math.nan, "rate": math.nan}
+    tp = predicted = 0.0
+    for rate, n, p in sorted(filled, reverse=True):
+        tp, predicted = tp + p, predicted + n
+        iou = tp / (predicted + total_pos - tp) if total_pos else math.nan
+        if not math.isnan(iou) and (math.isnan(best["iou"]) or iou > best["iou"]):
+            best = {"iou": iou, "f1": 2 * tp / (predicted + total_pos), "rate": rate}
+    return best

@@ -6,7 +6,13 @@ import math
 import pytest
 import torch
 
-from bevkit.eval.calibration import BEVCalibration, calibration_summary, pool_calibration
+from bevkit.eval.calibration import (
+    BEVCalibration,
+    calibration_summary,
+    edge_iou,
+    pool_calibration,
+    recalibrated_best_iou,
+)
 from bevkit.eval.plots import reliability_figure
 from bevkit.eval.results import visibility_key
 from tests.eval.test_metrics import logit, targets_from
@@ -33,6 +39,11 @@ def test_four_bins_by_hand():
         2.9 / 6, abs=1e-6
     )
     assert got["positives_above"] == pytest.approx({"0.25": 0.75, "0.5": 0.75, "0.75": 0.5})
+    # At 0.25: 3 of the 4 predicted cells positive, 4 positives: 3 / (4 + 4 - 3); at 0.5: 3 / 4.
+    assert edge_iou(got) == pytest.approx({"0.25": 0.6, "0.5": 0.75, "0.75": 0.5})
+    # Bins by positive rate: 1.0 (2 cells), 1.0 (1), 0.5 (2 cells, 1 positive), 0.0: the best keeps
+    # the first three, 4 of 5 predicted cells positive, every positive found: IoU 0.8, F1 8 / 9.
+    assert recalibrated_best_iou(got) == pytest.approx({"iou": 0.8, "f1": 8 / 9, "rate": 0.5})
 
 
 def test_the_ece_equals_a_brute_force_loop_and_pools_across_batches():

@@ -7,6 +7,7 @@ import torch
 from bevkit.config import build_config, build_model_from_dict, config_to_dict
 from bevkit.data import NuScenesBEVDataset
 from bevkit.data.batch import collate_samples
+from bevkit.eval.calibration import edge_iou
 from bevkit.eval.checkpoint import EvalError, config_from_checkpoint, read_checkpoint
 from bevkit.eval.cost import measure_latency
 from bevkit.eval.evaluate import evaluate_checkpoint
@@ -169,6 +170,11 @@ def test_an_evaluation_records_bins_that_agree_with_its_iou_counts(evaluation):
             assert sum(bins["positives"]) == counts["tp"] + counts["fn"]
             assert sum(bins["positives"][10:]) == counts["tp"]
             assert sum(bins["cells"][10:]) == counts["tp"] + counts["fp"]
+            by_edge = edge_iou(bins)
+            for t in ("0.3", "0.5"):
+                assert by_edge[t] == pytest.approx(
+                    r["iou"][task][vis]["by_threshold"][f"iou@{t}"], nan_ok=True
+                )
 
 
 def test_preview_holds_targets_and_probabilities(evaluation):
