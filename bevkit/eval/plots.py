@@ -446,8 +446,8 @@ def reliability_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
     """One panel per task: each row's positive rate against its mean probability, per probability
     bin (``result["calibration"]``, the seeds' bins summed), over the diagonal of a calibrated head.
 
-    A curve above the diagonal is under-confident: its cells are positive more often than it
-    says, which IoU at the fixed 0.5 punishes. The legend gives the ECE and the share of the
+    A curve above the diagonal is under-confident (its cells are positive more often than it
+    says), one below over-confident. The legend gives the ECE and the share of the
     positive cells predicted at 0.5 or above (the recall at the headline threshold).
     """
     tasks = list(tasks)
@@ -491,7 +491,7 @@ def reliability_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
     counts = {len(_row_results(results)) for _, results in rows}
     pooled = f" (bins summed over {max(counts)} seeds)" if max(counts) > 1 else ""
     fig.suptitle(
-        title or f"Reliability on the validation split{pooled}; above the diagonal = under-confident",
+        title or f"Reliability on val{pooled}: above the diagonal under-confident, below over-confident",
         fontsize=9,
     )
     fig.tight_layout()
