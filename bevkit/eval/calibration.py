@@ -1,11 +1,12 @@
 """How well a BEV head's probabilities match how often its cells are positive: reliability bins.
 
-IoU at the fixed 0.5 threshold rewards calibration as much as localisation: a head whose
-vehicle cells get probability 0.4 scores 0 at 0.5 however well it places them. The bins here
-say which: over every valid cell of a split, per task, the cells whose ``sigmoid(logit)`` falls
-in each of ``bins`` equal probability bins, how many of them are positive, and the sum of their
-probabilities. From those follow a reliability curve (the positive rate against the mean
-probability per bin, the diagonal being calibrated), the expected calibration error
+IoU at the fixed 0.5 threshold counts a cell only where its probability reaches 0.5: a head
+whose vehicle cells all get 0.4 scores 0 however well it places them. Whether that is a
+miscalibrated head or one that does not yet separate the cells, these bins say: over every
+valid cell of a split, per task, the cells whose ``sigmoid(logit)`` falls in each of ``bins``
+equal probability bins, how many of them are positive, and the sum of their probabilities.
+From those follow a reliability curve (the positive rate against the mean probability per bin,
+the diagonal being calibrated), the expected calibration error
 
     ECE = sum over bins of (cells in the bin / all cells) * |positive rate - mean probability|,
 
