@@ -52,7 +52,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from bevkit.config import build_config, config_to_dict, select_device
-from bevkit.eval.cost import SPEED_DRIFT
+from bevkit.eval.cost import SPEED_DRIFT, reference_matmul
 from bevkit.io import write_json_atomic
 
 from .grid import CompareError, RunSpec
@@ -221,7 +221,7 @@ def _timing(
     ``retimed`` (a set, for ``--retime``) a kept timing is measured again, once per config: the
     names measured so far are added to the set.
     """
-    from bevkit.eval.cost import device_name, reference_matmul, reference_text
+    from bevkit.eval.cost import device_name, reference_text
     from bevkit.eval.results import run_key, utc_now
 
     overrides = [o for o in spec.overrides if not o.startswith("train.seed=")]
@@ -247,20 +247,6 @@ def _timing(
     }
     write_json_atomic(path, record)
     return record, name
-
-
-class _ReferenceNow:
-    """The machine's reference benchmark, measured on first use and then kept (one per compare)."""
-
-    def __init__(self):
-        self._reference = None
-
-    def __call__(self) -> dict:
-        if self._reference is None:
-            from bevkit.eval.cost import reference_matmul
-
-            self._reference = reference_matmul()
-        return self._reference
 
 
 def speed_drift_warning(label: str, minutes: float, timed: dict | None, now: dict) -> str | None:
@@ -292,12 +278,13 @@ def time_budget_specs(
     log = log or logger.info
     out, said = [], set()
     retimed = set() if retime else None
-    now, checked = _ReferenceNow(), set()
+    checked = set()
     for spec in specs:
         timing, name = _timing(spec, Path(results_dir), Path(runs_dir), log, retimed)
         if timing.get("reference") and name not in checked:  # once per kept warm-up
             checked.add(name)
-            warning = speed_drift_warning(spec.label, budget.minutes, timing["reference"], now())
+            now = reference_matmul()  # measured once a minute at most (bevkit.eval.cost)
+            warning = speed_drift_warning(spec.label, budget.minutes, timing["reference"], now)
             if warning:
                 log(warning)
         per_step = timing["seconds_per_step"]

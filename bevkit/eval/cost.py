@@ -16,6 +16,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from time import monotonic
 
 import torch
 
@@ -27,6 +28,7 @@ from .checkpoint import EvalError
 
 __all__ = [
     "REFERENCE_BENCHMARK",
+    "REFERENCE_REUSE_S",
     "SPEED_DRIFT",
     "count_parameters",
     "device_name",
@@ -77,18 +79,33 @@ REFERENCE_BENCHMARK = "2048^3 fp32 matmul"
 #: Two speeds of one machine more than this factor apart (by their reference benchmark) do not
 #: compare: a kept time-budget warm-up is then said to be stale, a table's latencies not comparable.
 SPEED_DRIFT = 1.5
+#: Seconds for which :func:`reference_matmul` returns its last measurement instead of a new one.
+REFERENCE_REUSE_S = 60.0
+# (device, size, repeats, threads) -> (monotonic time, record) of the last measurement.
+_RECENT: dict[tuple, tuple[float, dict]] = {}
 
 
-def reference_matmul(device=None, *, size: int = 2048, repeats: int = 5) -> dict:
-    """The machine's reference benchmark now: the best of ``repeats`` ``size``-cubed fp32 matmuls.
+def reference_matmul(
+    device=None, *, size: int = 2048, repeats: int = 5, max_age_s: float | None = None
+) -> dict:
+    """The machine's reference benchmark: the best of ``repeats`` ``size``-cubed fp32 matmuls.
 
     The same VM type runs 2048^3 matmuls at 100 to 300 GFLOP/s from one day to the next, and a
     latency or a training time means little without it: bevkit records it beside every such
     figure (each result's ``machine.reference``, a time budget's warm-up) so a reader compares
     speeds only at similar references. About ``(repeats + 1) x`` 75 ms on a 2-core AMD EPYC at
-    2 threads. Returns ``{"benchmark", "best_ms", "median_ms", "gflops", "threads", "device"}``.
+    2 threads. A measurement of this process at most ``max_age_s`` old (default
+    :data:`REFERENCE_REUSE_S`) is returned again, with its age: a machine's speed does not change
+    within a minute, and an evaluation right after a training, or a test suite's hundred small
+    evaluations, need not time it again. Returns ``{"benchmark", "best_ms", "median_ms",
+    "gflops", "threads", "device", "age_s"}``.
     """
     device = torch.device(device or "cpu")
+    key = (str(device), size, repeats, torch.get_num_threads())
+    max_age_s = REFERENCE_REUSE_S if max_age_s is None else max_age_s
+    if key in _RECENT and monotonic() - _RECENT[key][0] <= max_age_s:
+        measured_at, record = _RECENT[key]
+        return {**record, "age_s": round(monotonic() - measured_at, 1)}
     a = torch.randn(size, size, device=device)
     b = torch.randn(size, size, device=device)
     times = []
@@ -101,14 +118,17 @@ def reference_matmul(device=None, *, size: int = 2048, repeats: int = 5) -> dict
             times.append((time.perf_counter() - t0) * 1000.0)
     times = times[1:]  # the first is a warm-up (allocation, kernel selection)
     best = min(times)
-    return {
+    record = {
         "benchmark": REFERENCE_BENCHMARK if size == 2048 else f"{size}^3 fp32 matmul",
         "best_ms": round(best, 3),
         "median_ms": round(statistics.median(times), 3),
         "gflops": round(2.0 * size**3 / (best / 1000.0) / 1e9, 1),
         "threads": torch.get_num_threads(),
         "device": device_name(device),
+        "age_s": 0.0,
     }
+    _RECENT[key] = (monotonic(), record)
+    return dict(record)
 
 
 def reference_text(reference: dict | None) -> str:

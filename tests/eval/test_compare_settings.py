@@ -379,7 +379,7 @@ def test_compare_warns_once_per_kept_warm_up_and_records_its_reference(monkeypat
         "reference": ref(74.0),
     }
     monkeypatch.setattr(budget_module, "_timing", lambda spec, *a: (timing, "budget/x.json"))
-    monkeypatch.setattr("bevkit.eval.cost.reference_matmul", lambda *a, **k: ref(160.0))
+    monkeypatch.setattr(budget_module, "reference_matmul", lambda *a, **k: ref(160.0))
     said = []
     specs = build_grid("vehicle", ["lss"], "224x480", seeds=2)  # two seeds share one warm-up
     timed = time_budget_specs(specs, Budget(1.0), tmp_path, tmp_path, log=said.append)

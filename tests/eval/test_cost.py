@@ -45,7 +45,11 @@ class FakeClock:
 def test_the_reference_benchmark_is_the_best_of_the_matmuls_after_the_first(monkeypatch):
     # The first (warm-up) matmul "takes" 9 ms and is not counted; the timed ones 3, 1, 2 ms.
     monkeypatch.setattr(cost, "time", FakeClock([9.0, 3.0, 1.0, 2.0]))
+    monkeypatch.setattr(cost, "_RECENT", {})
     ref = cost.reference_matmul("cpu", size=64, repeats=3)
+    # Within a minute the same measurement comes back (the clock would run out if timed again).
+    again = cost.reference_matmul("cpu", size=64, repeats=3)
+    assert {**again, "age_s": 0.0} == ref and 0.0 <= again["age_s"] < 60
     assert ref["best_ms"] == 1.0 and ref["median_ms"] == 2.0
     assert ref["gflops"] == round(2 * 64**3 / 1e-3 / 1e9, 1)  # 0.5 GFLOP/s, by hand
     assert ref["benchmark"] == "64^3 fp32 matmul" and ref["threads"] == torch.get_num_threads()
@@ -56,5 +60,6 @@ def test_the_reference_benchmark_is_the_best_of_the_matmuls_after_the_first(monk
 
 
 def test_the_reference_benchmark_measures_a_real_matmul():
-    ref = cost.reference_matmul("cpu", size=256, repeats=2)
+    ref = cost.reference_matmul("cpu", size=256, repeats=2, max_age_s=0.0)
+    assert ref["age_s"] == 0.0
     assert 0 < ref["best_ms"] <= ref["median_ms"] and ref["device"] == device_name(torch.device("cpu"))
