@@ -442,6 +442,35 @@ def plot_reliability(rows: ChartRows, tasks, out_path: str | Path, *, title: str
     return _save_figure(reliability_figure(rows, tasks, title=title), out_path)
 
 
+def _reliability_panel(ax, rows: ChartRows, task: str, colors: list) -> None:
+    """One task's reliability curves: a point per bin of at least ``_MIN_BIN_CELLS`` cells."""
+    ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=0.8)
+    for k, (label, results) in enumerate(rows):
+        bins = _pooled_bins(results, task)
+        kept = (
+            []
+            if bins is None
+            else [
+                (s / n, p / n)
+                for n, p, s in zip(bins["cells"], bins["positives"], bins["prob_sum"], strict=True)
+                if n >= _MIN_BIN_CELLS
+            ]
+        )
+        if not kept:
+            continue
+        xs, ys = zip(*kept, strict=True)
+        recall = 100.0 * bins["positives_above"]["0.5"]
+        text = f"{label}: ECE {bins['ece']:.3f}, {recall:.0f} % >= 0.5"
+        ax.plot(xs, ys, marker="o", markersize=3, color=colors[k], label=text)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title(_task_label(task), fontsize=9)
+    ax.set_xlabel("mean predicted probability", fontsize=8)
+    ax.tick_params(labelsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, loc="upper left")
+
+
 def reliability_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
     """One panel per task: each row's positive rate against its mean probability, per probability
     bin (``result["calibration"]``, the seeds' bins summed), over the diagonal of a calibrated head.
@@ -457,43 +486,13 @@ def reliability_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
     colors = _row_colors(len(rows))
     for j, task in enumerate(tasks):
         ax = fig.add_subplot(1, len(tasks), j + 1)
-        ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=0.8)
-        for k, (label, results) in enumerate(rows):
-            bins = _pooled_bins(results, task)
-            if bins is None:
-                continue
-            kept = [
-                (s / n, p / n)
-                for n, p, s in zip(bins["cells"], bins["positives"], bins["prob_sum"], strict=True)
-                if n >= _MIN_BIN_CELLS
-            ]
-            if not kept:
-                continue
-            xs, ys = zip(*kept, strict=True)
-            recall = 100.0 * bins["positives_above"]["0.5"]
-            ax.plot(
-                xs,
-                ys,
-                marker="o",
-                markersize=3,
-                color=colors[k],
-                label=f"{label}: ECE {bins['ece']:.3f}, {recall:.0f} % >= 0.5",
-            )
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1)
-        ax.set_title(_task_label(task), fontsize=9)
-        ax.set_xlabel("mean predicted probability", fontsize=8)
+        _reliability_panel(ax, rows, task, colors)
         if j == 0:
             ax.set_ylabel("share of cells positive", fontsize=8)
-        ax.tick_params(labelsize=7)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6, loc="upper left")
-    counts = {len(_row_results(results)) for _, results in rows}
-    pooled = f" (bins summed over {max(counts)} seeds)" if max(counts) > 1 else ""
-    fig.suptitle(
-        title or f"Reliability on val{pooled}: above the diagonal under-confident, below over-confident",
-        fontsize=9,
-    )
+    seeds = max(len(_row_results(results)) for _, results in rows)
+    pooled = f" (bins summed over {seeds} seeds)" if seeds > 1 else ""
+    default = f"Reliability on val{pooled}: above the diagonal under-confident, below over-confident"
+    fig.suptitle(title or default, fontsize=9)
     fig.tight_layout()
     return fig
 
