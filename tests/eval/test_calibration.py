@@ -95,4 +95,4 @@ def test_the_reliability_picture_draws_the_seeds_bins_summed():
     ece = (abs(20 - 200) + abs(50 - 35) + abs(25 - 24) + abs(90 - 85)) / 2240  # 2240 cells
     # Positives at or above 0.5: the last two bins' 25 + 90 of 185.
     assert ax.get_legend().get_texts()[0].get_text() == f"lss: ECE {ece:.3f}, {100 * 115 / 185:.0f} % >= 0.5"
-    assert "summed over 2 seeds" in fig._suptitle.get_text()
+    assert "summed over 2 seeds" in fig.get_suptitle()
