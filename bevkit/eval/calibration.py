@@ -36,7 +36,7 @@ from torchmetrics import Metric
 
 from bevkit.data.batch import TaskTargets
 
-from .metrics import BEVIoU
+from .metrics import seg_inputs
 
 __all__ = ["BEVCalibration", "calibration_summary", "edge_iou", "pool_calibration", "recalibrated_best_iou"]
 
@@ -46,7 +46,7 @@ class BEVCalibration(Metric):
 
     States are float64 ``[T, bins]`` (tasks x probability bins): ``cells``, ``positives`` and
     ``prob_sum``, summed across processes. Bin ``b`` holds probabilities in ``[b/bins,
-    (b+1)/bins)``, the last also 1.0. Validity follows :meth:`BEVIoU.update`.
+    (b+1)/bins)``, the last also 1.0. Validity follows :meth:`~bevkit.eval.metrics.BEVIoU.update`.
 
     Args:
         tasks: task names.
@@ -76,7 +76,7 @@ class BEVCalibration(Metric):
     ) -> None:
         """Accumulate one batch: ``preds[task]["seg"]`` ``[B, 1, X, Y]`` logits (bev), as in BEVIoU."""
         for index, task in enumerate(self.tasks):
-            logits, target, valid = BEVIoU._task_inputs(task, preds, targets, min_visibility)
+            logits, target, valid = seg_inputs(task, preds, targets, min_visibility, "BEVCalibration.update")
             probs = torch.sigmoid(logits.float())[valid].double()
             positive = (target.seg > 0.5)[valid].double()
             which = (probs * self.bins).long().clamp_(0, self.bins - 1)

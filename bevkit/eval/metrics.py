@@ -17,7 +17,7 @@ from torchmetrics import Metric
 
 from bevkit.data.batch import TaskTargets
 
-__all__ = ["BEVIoU", "MultiClassIoU", "visibility_valid_mask", "threshold_key"]
+__all__ = ["BEVIoU", "MultiClassIoU", "seg_inputs", "visibility_valid_mask", "threshold_key"]
 
 
 def threshold_key(threshold: float) -> str:
@@ -36,6 +36,32 @@ def visibility_valid_mask(visibility: torch.Tensor, min_visibility: int) -> torc
     tokens = visibility.long()
     ignored = (tokens >= 1) & (tokens < int(min_visibility))
     return (~ignored).unsqueeze(1)
+
+
+def seg_inputs(task: str, preds, targets, min_visibility, caller: str = "BEVIoU.update"):
+    """``(logits, target, valid)`` of one task for a metric's ``update``: the ``[B, 1, X, Y]`` seg
+    logits, its :class:`TaskTargets`, and the cells that count (``TaskTargets.valid``, or the
+    validity under ``min_visibility``). One-line errors name ``caller``."""
+    if task not in preds or "seg" not in preds[task]:
+        raise KeyError(f"{caller}: preds has no {task!r} 'seg' logits (tasks given: {sorted(preds)})")
+    if task not in targets:
+        raise KeyError(f"{caller}: targets has no {task!r} (tasks given: {sorted(targets)})")
+    logits, target = preds[task]["seg"], targets[task]
+    if logits.shape != target.seg.shape:
+        raise ValueError(
+            f"{caller}: {task!r} seg logits {tuple(logits.shape)} vs target "
+            f"{tuple(target.seg.shape)}; both must be [B, 1, X, Y] on the same grid"
+        )
+    if min_visibility is None:
+        valid = target.valid.bool()
+    else:
+        valid = visibility_valid_mask(target.visibility, min_visibility)
+    if valid.shape != logits.shape:
+        raise ValueError(
+            f"{caller}: {task!r} validity mask {tuple(valid.shape)} does not match "
+            f"the logits {tuple(logits.shape)}"
+        )
+    return logits, target, valid
 
 
 class BEVIoU(Metric):
@@ -94,7 +120,7 @@ class BEVIoU(Metric):
                 ``TaskTargets.visibility`` (object cells with token ``< min_visibility`` ignored).
         """
         for index, task in enumerate(self.tasks):
-            logits, target, valid = self._task_inputs(task, preds, targets, min_visibility)
+            logits, target, valid = seg_inputs(task, preds, targets, min_visibility)
             probs = torch.sigmoid(logits.float())
             positive = (target.seg > 0.5) & valid
             negative = (target.seg <= 0.5) & valid
@@ -103,31 +129,6 @@ class BEVIoU(Metric):
                 self.tp[index, k] += (predicted & positive).sum().to(self.tp)
                 self.fp[index, k] += (predicted & negative).sum().to(self.fp)
                 self.fn[index, k] += (~predicted & positive).sum().to(self.fn)
-
-    @staticmethod
-    def _task_inputs(task: str, preds, targets, min_visibility):
-        if task not in preds or "seg" not in preds[task]:
-            raise KeyError(
-                f"BEVIoU.update: preds has no {task!r} 'seg' logits (tasks given: {sorted(preds)})"
-            )
-        if task not in targets:
-            raise KeyError(f"BEVIoU.update: targets has no {task!r} (tasks given: {sorted(targets)})")
-        logits, target = preds[task]["seg"], targets[task]
-        if logits.shape != target.seg.shape:
-            raise ValueError(
-                f"BEVIoU.update: {task!r} seg logits {tuple(logits.shape)} vs target "
-                f"{tuple(target.seg.shape)}; both must be [B, 1, X, Y] on the same grid"
-            )
-        if min_visibility is None:
-            valid = target.valid.bool()
-        else:
-            valid = visibility_valid_mask(target.visibility, min_visibility)
-        if valid.shape != logits.shape:
-            raise ValueError(
-                f"BEVIoU.update: {task!r} validity mask {tuple(valid.shape)} does not match "
-                f"the logits {tuple(logits.shape)}"
-            )
-        return logits, target, valid
 
     @contextmanager
     def _summed(self):
