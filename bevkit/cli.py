@@ -70,8 +70,10 @@ def _cmd_eval(args) -> int:
         None,
         args.overrides,
         results_dir=args.results_dir,
+        warmup=args.warmup,
         runs=args.runs,
         measure_memory=not args.no_memory,
+        preview_samples=args.preview_samples,
         progress=not args.quiet,
     )
     result = evaluation.result
@@ -119,8 +121,10 @@ def _cmd_compare(args) -> int:
         allow_mixed_protocols=args.allow_mixed_protocols,
         retrain=args.retrain,
         retime=args.retime,
+        warmup=args.warmup,
         runs=args.runs,
         measure_memory=not args.no_memory,
+        preview_samples=args.preview_samples,
         pictures=not args.no_pictures,
         progress=not args.quiet,
         keep_going=args.keep_going,
@@ -279,10 +283,50 @@ def _add_eval(sub) -> None:
         help="checkpoint=PATH, then data.* / task= / data.protocol.min_visibility=1 overrides",
     )
     p.add_argument("--results-dir", default="results", help="where the result JSON is written")
-    p.add_argument("--runs", type=int, default=10, help="timed batch-1 forward passes for the latency")
+    _add_latency_passes(p)
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurement")
+    _add_preview_samples(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_eval)
+
+
+def _int_at_least(minimum: int):
+    """An argparse type: a whole number >= ``minimum``, else argparse's one-line usage error."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be {minimum} or more, got {value}")
+        return value
+
+    return parse
+
+
+def _add_latency_passes(p) -> None:
+    p.add_argument(
+        "--warmup", type=_int_at_least(0), default=3, metavar="N", help="untimed batch-1 passes first"
+    )
+    p.add_argument(
+        "--runs",
+        type=_int_at_least(1),
+        default=10,
+        metavar="N",
+        help="timed batch-1 passes (latency: median)",
+    )
+
+
+def _add_preview_samples(p) -> None:
+    # A preview is about 0.85 MB per result; 0 keeps re-evaluations that are committed small.
+    p.add_argument(
+        "--preview-samples",
+        type=_int_at_least(0),
+        default=3,
+        metavar="N",
+        help="validation samples kept next to each result for the prediction pictures (0 = none)",
+    )
 
 
 def _add_compare(sub) -> None:
@@ -339,9 +383,10 @@ def _add_compare(sub) -> None:
         action="store_true",
         help="with --budget time=MIN: time every row's warm-up again now, replacing the kept timings",
     )
-    p.add_argument("--runs", type=int, default=10, help="timed forward passes for the latency")
-    p.add_argument("--no-memory", action="store_true")
+    _add_latency_passes(p)
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory measurement")
     p.add_argument("--no-pictures", action="store_true")
+    _add_preview_samples(p)
     p.add_argument("--keep-going", action="store_true", help="show a failed run as '-' and go on")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("overrides", nargs="*", help="KEY=VALUE items applied to every run")

@@ -1,5 +1,6 @@
 """The ``bevkit`` command through its real entry points."""
 
+import json
 import subprocess
 import sys
 
@@ -138,6 +139,8 @@ def test_eval_of_a_fresh_checkpoint_exits_0_and_prints_iou_and_latency(tiny_worl
             "--runs",
             "1",
             "--no-memory",
+            "--preview-samples",
+            "0",
             "--quiet",
         ]
     )
@@ -145,6 +148,28 @@ def test_eval_of_a_fresh_checkpoint_exits_0_and_prints_iou_and_latency(tiny_worl
     assert code == 0
     assert "vehicle: " in out and "min_vis=2 IoU@0.5" in out
     assert "latency" in out and " ms (median, batch 1) on cpu" in out
+    [written] = (tmp_path / "results").glob("*.json")
+    assert json.loads(written.read_text())["preview"] is None
+    assert not list((tmp_path / "results").glob("*.npz"))
+
+
+def test_compare_passes_preview_samples_and_refuses_a_negative(monkeypatch, capsys):
+    import bevkit.compare
+
+    seen = {}
+
+    def fake_run_compare(**kwargs):
+        seen.update(kwargs)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(bevkit.compare, "run_compare", fake_run_compare)
+    with pytest.raises(SystemExit):
+        main(["compare", "--preview-samples", "0"])
+    assert seen["preview_samples"] == 0
+    with pytest.raises(SystemExit) as refused:
+        main(["compare", "--preview-samples", "-1"])
+    assert refused.value.code == 2
+    assert "--preview-samples: must be 0 or more, got -1" in capsys.readouterr().err
 
 
 def test_bad_task_fails_before_writing_the_run_folder(tmp_path, capsys):

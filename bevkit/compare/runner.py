@@ -698,7 +698,9 @@ def run_compare(
         reported: add the published nuScenes numbers as a separate, labelled block.
         allow_mixed_protocols: footnote, instead of refusing, results of different protocols in a column.
         pictures: write the pictures next to the tables.
-        retrain, retime, warmup, runs, measure_memory, preview_samples, progress, keep_going, log: as
+        preview_samples: validation samples kept next to each new result for the prediction
+            pictures; 0 writes none (the pictures then show only reused results' previews, 3 samples).
+        retrain, retime, warmup, runs, measure_memory, progress, keep_going, log: as
             in :func:`run_grid` (``retime`` needs a time budget).
     """
     t0 = time.time()
@@ -730,7 +732,7 @@ def run_compare(
     if out_dir is None:
         out_dir = Path(results_dir) / (f"ablation-{ablation}" if ablation else "compare")
     manifest = _manifest(command, grid_runs, extra, time.time() - t0, Path(out_dir))
-    pictures_of = dict(runs=grid_runs, tasks=task_list, size=sizes[0], max_samples=max(1, preview_samples))
+    pictures_of = dict(runs=grid_runs, tasks=task_list, size=sizes[0], max_samples=preview_samples or 3)
     files = render_outputs(tables, out_dir, pictures=pictures, manifest=manifest, log=log, **pictures_of)
     terminal = "\n".join(render_terminal(t) for t in tables)
     return CompareResult(
