@@ -56,6 +56,13 @@ def _cmd_train(args) -> int:
             if result.reports.get(stage):
                 shown = ", ".join(f"{k} {v:.3g}" for k, v in result.reports[stage].items())
                 print(f"  report after {stage}: {shown}")
+        if result.session:
+            from bevkit.eval.cost import reference_text
+
+            print(
+                f"  machine speed before and after: {reference_text(result.session['reference_before'])}, "
+                f"{reference_text(result.session['reference_after'])}"
+            )
         if result.notes:  # the transform warned about them once when it was built
             print(f"  run notes: {result.run_dir / 'notes.json'}")
         for stage, path in result.checkpoints.items():

@@ -27,7 +27,6 @@ from bevkit.config import (
     build_dataset,
     config_to_dict,
     resolve_data_root,
-    select_device,
 )
 from bevkit.data.pon import TABLE_CLASSES
 from bevkit.eval.checkpoint import read_checkpoint
@@ -244,17 +243,15 @@ def _skip_reason(spec: RunSpec, done: list[GridRun]) -> str | None:
 def _train(spec: RunSpec, run_dir: Path, retrain: bool, name: str, say) -> dict:
     """Train (or resume) ``spec``'s run; its steps, this process's minutes and the machine's
     reference benchmark before and after them (a run's minutes mean little without its speed)."""
-    from bevkit.eval.cost import reference_matmul, reference_text
+    from bevkit.eval.cost import reference_text
     from bevkit.train.trainer import Trainer  # compare trains only a run that has no result
 
     # A finished run resumes to a no-op, a partial one resumes where it stopped.
     overrides = [*spec.overrides, f"train.out_dir={run_dir}", "train.progress=false"]
     cfg = build_config(overrides + (["train.resume=never"] if retrain else []))
     say(f"bevkit compare: {name}: training in {run_dir}")
-    device = select_device(cfg.train.device)
-    before = reference_matmul(device)
     trained = Trainer(cfg, log=say).fit()
-    after = reference_matmul(device)
+    before, after = trained.session["reference_before"], trained.session["reference_after"]
     minutes = trained.seconds / 60.0
     say(
         f"bevkit compare: {name}: {trained.steps} steps, {minutes:.1f} min in this process; machine "

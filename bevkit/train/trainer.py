@@ -34,6 +34,7 @@ from bevkit.data.batch import Batch, collate_samples
 from bevkit.data.pon import PON_CLASSES, TABLE_CLASSES
 from bevkit.data.pon_dataset import collate_pon
 from bevkit.errors import BevkitError
+from bevkit.eval.cost import machine_info, reference_matmul
 from bevkit.eval.metrics import BEVIoU, MultiClassIoU
 from bevkit.io import write_bytes_atomic, write_json_atomic
 from bevkit.losses.bev import BEVLossWeights, bev_loss, masked_targets
@@ -73,6 +74,7 @@ class TrainResult:
     seconds: float = 0.0
     reports: dict[str, dict] = field(default_factory=dict)  # stage -> the transform's after_stage metrics
     notes: dict[str, str] = field(default_factory=dict)  # the transform's run_notes()
+    session: dict = field(default_factory=dict)  # this process's entry of sessions.json (main rank)
 
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:
@@ -266,6 +268,8 @@ class Trainer:
     def fit(self) -> TrainResult:
         t0 = time.time()
         start = self._setup()
+        # A run's minutes mean little without the machine's speed (these VMs differ up to 3x).
+        reference_before = reference_matmul(self.device) if self.dist.is_main else None
         result = TrainResult(
             run_dir=self.run_dir,
             stages=[s.name for s in self.stages],
@@ -283,7 +287,27 @@ class Trainer:
             cleanup_distributed()
         result.steps = step
         result.seconds = time.time() - t0
+        if self.dist.is_main:
+            result.session = self._record_session(start.step, step, result.seconds, reference_before)
         return result
+
+    def _record_session(self, from_step: int, to_step: int, seconds: float, reference_before) -> dict:
+        """Append this process's training to ``sessions.json``: its steps, minutes, machine and
+        reference benchmark before and after. A resumed run gets one entry per process that
+        trained it to its end (an interrupted or killed process leaves none); a no-op resume none."""
+        session = {
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(time.time() - seconds)),
+            "from_step": int(from_step),
+            "to_step": int(to_step),
+            "seconds": round(seconds, 1),
+            "machine": machine_info(self.device),
+            "reference_before": reference_before,
+            "reference_after": reference_matmul(self.device),
+        }
+        if to_step > from_step:
+            path = self.run_dir / "sessions.json"
+            write_json_atomic(path, [*_earlier_sessions(path), session])
+        return session
 
     def _collect_finished_stages(self, result: TrainResult, first_stage: int) -> None:
         """Stage checkpoints and metrics of the stages a resumed run finished before."""
@@ -592,6 +616,22 @@ class Trainer:
             dist.barrier()
         self._last_save = time.time()
         return path
+
+
+def _earlier_sessions(path: Path) -> list:
+    """The entries of an existing ``sessions.json``; an unreadable one is set aside, not lost."""
+    if not path.is_file():
+        return []
+    try:
+        earlier = json.loads(path.read_text())
+        if isinstance(earlier, list):
+            return earlier
+    except (OSError, ValueError):
+        pass
+    kept = path.with_suffix(".json.unreadable")
+    path.replace(kept)
+    logger.warning("%s is not a JSON list; kept as %s, a new one started", path, kept)
+    return []
 
 
 def _with_buffers(state: dict, buffers: dict | None) -> dict:

@@ -168,3 +168,52 @@ def test_reference_depth_follows_the_transform_and_the_data(tiny_world, tmp_path
     assert resolve_depth_source(make_cfg(tiny_world, tmp_path), synth) == "exact"
     assert resolve_depth_source(make_cfg(tiny_world, tmp_path), "v1.0-trainval") == "lidar"
     assert resolve_depth_source(make_cfg(tiny_world, tmp_path, "data.depth_source=none"), synth) is None
+
+
+def test_each_training_process_appends_its_steps_and_machine_speed_to_sessions_json(
+    tiny_world, tmp_path, monkeypatch
+):
+    import json
+
+    run = tmp_path / "run"
+    cfg = make_cfg(tiny_world, run, "train.epochs=2")
+    real = trainer_mod.compute_loss
+    calls = {"n": 0}
+
+    def interrupt_at_third(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_mod, "compute_loss", interrupt_at_third)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, log=lambda m: None).fit()
+    assert not (run / "sessions.json").exists()  # an interrupted process records nothing
+    monkeypatch.setattr(trainer_mod, "compute_loss", real)
+    earlier = {"from_step": 0, "to_step": 2, "note": "an earlier process's entry, kept"}
+    (run / "sessions.json").write_text(json.dumps([earlier]))
+    resumed = Trainer(cfg, log=lambda m: None).fit()
+    noop = Trainer(cfg, log=lambda m: None).fit()
+    sessions = json.loads((run / "sessions.json").read_text())
+    # The resumed process trained steps 2-4 and is appended; a no-op resume adds no entry.
+    assert sessions == [earlier, resumed.session]
+    assert (resumed.session["from_step"], resumed.session["to_step"]) == (2, 4)
+    assert (noop.session["from_step"], noop.session["to_step"]) == (4, 4)
+    s = resumed.session
+    assert s["machine"]["torch"] == torch.__version__
+    for ref in (s["reference_before"], s["reference_after"]):
+        assert ref["benchmark"] == "2048^3 fp32 matmul" and ref["best_ms"] > 0
+    assert 0 < s["seconds"] and s["started_utc"].endswith("Z")
+
+
+def test_an_unreadable_sessions_json_is_set_aside_not_lost(tmp_path):
+    from bevkit.train.trainer import _earlier_sessions
+
+    path = tmp_path / "sessions.json"
+    assert _earlier_sessions(path) == []
+    path.write_text('[{"from_step": 0, "to_step": 3}]')
+    assert _earlier_sessions(path) == [{"from_step": 0, "to_step": 3}]
+    path.write_text("{not json")
+    assert _earlier_sessions(path) == []
+    assert (tmp_path / "sessions.json.unreadable").read_text() == "{not json"
