@@ -429,12 +429,13 @@ def plot_iou_vs_latency(rows: ChartRows, tasks, out_path: str | Path, *, title: 
 _MIN_BIN_CELLS = 50
 
 
-def _pooled_bins(results: dict | list[dict], task: str) -> dict | None:
-    """A row's reliability bins for ``task`` at its headline visibility, summed over its seeds."""
+def _pooled_bins(results: dict | list[dict], task: str) -> tuple[dict | None, int]:
+    """A row's reliability bins for ``task`` at its headline visibility, summed over the seeds
+    that have them (results evaluated before 2026-12-24 16:00 UTC have none), and their count."""
     key = entry_key(task, headline_visibility(task))
     entries = [(r.get("calibration") or {}).get(task, {}).get(key) for r in _row_results(results)]
     entries = [e for e in entries if e]
-    return pool_calibration(entries) if entries else None
+    return (pool_calibration(entries) if entries else None), len(entries)
 
 
 def plot_reliability(rows: ChartRows, tasks, out_path: str | Path, *, title: str = "") -> Path:
@@ -446,7 +447,8 @@ def _reliability_panel(ax, rows: ChartRows, task: str, colors: list) -> None:
     """One task's reliability curves: a point per bin of at least ``_MIN_BIN_CELLS`` cells."""
     ax.plot([0, 1], [0, 1], color="grey", linestyle="--", linewidth=0.8)
     for k, (label, results) in enumerate(rows):
-        bins = _pooled_bins(results, task)
+        bins, pooled = _pooled_bins(results, task)
+        seeds = len(_row_results(results))
         kept = (
             []
             if bins is None
@@ -460,7 +462,8 @@ def _reliability_panel(ax, rows: ChartRows, task: str, colors: list) -> None:
             continue
         xs, ys = zip(*kept, strict=True)
         recall = 100.0 * bins["positives_above"]["0.5"]
-        text = f"{label}: ECE {bins['ece']:.3f}, {recall:.0f} % >= 0.5"
+        partial = f" ({pooled} of {seeds} seeds)" if pooled < seeds else ""
+        text = f"{label}{partial}: ECE {bins['ece']:.3f}, {recall:.0f} % >= 0.5"
         ax.plot(xs, ys, marker="o", markersize=3, color=colors[k], label=text)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
@@ -489,8 +492,11 @@ def reliability_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
         _reliability_panel(ax, rows, task, colors)
         if j == 0:
             ax.set_ylabel("share of cells positive", fontsize=8)
-    seeds = max(len(_row_results(results)) for _, results in rows)
-    pooled = f" (bins summed over {seeds} seeds)" if seeds > 1 else ""
+    counts = {_pooled_bins(results, task)[1] for _, results in rows for task in tasks} - {0}
+    if len(counts) > 1:  # the legend says which rows pooled fewer
+        pooled = " (bins summed over each row's seeds)"
+    else:
+        pooled = f" (bins summed over {counts.pop()} seeds)" if counts and max(counts) > 1 else ""
     default = f"Reliability on val{pooled}: above the diagonal under-confident, below over-confident"
     fig.suptitle(title or default, fontsize=9)
     fig.tight_layout()

@@ -96,3 +96,15 @@ def test_the_reliability_picture_draws_the_seeds_bins_summed():
     # Positives at or above 0.5: the last two bins' 25 + 90 of 185.
     assert ax.get_legend().get_texts()[0].get_text() == f"lss: ECE {ece:.3f}, {100 * 115 / 185:.0f} % >= 0.5"
     assert "summed over 2 seeds" in fig.get_suptitle()
+
+
+def test_a_seed_without_bins_is_not_counted_and_the_legend_says_so():
+    # Seed 0 was evaluated before results kept bins: the row pools one seed of two.
+    with_bins = seed_bins([900.0, 100.0], [9.0, 60.0], [90.0, 55.0])
+    fig = reliability_figure([("lss", [{}, with_bins]), ("cvt", [with_bins, with_bins])], ["vehicle"])
+    texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert texts[0].startswith("lss (1 of 2 seeds): ECE ")
+    assert texts[1].startswith("cvt: ECE ")
+    assert "summed over each row's seeds" in fig.get_suptitle()
+    fig = reliability_figure([("lss", [{}, with_bins])], ["vehicle"])
+    assert "summed over" not in fig.get_suptitle()  # one seed's bins: nothing summed
