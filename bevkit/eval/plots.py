@@ -493,10 +493,11 @@ def reliability_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
         if j == 0:
             ax.set_ylabel("share of cells positive", fontsize=8)
     counts = {_pooled_bins(results, task)[1] for _, results in rows for task in tasks} - {0}
+    pooled = ""
     if len(counts) > 1:  # the legend says which rows pooled fewer
         pooled = " (bins summed over each row's seeds)"
-    else:
-        pooled = f" (bins summed over {counts.pop()} seeds)" if counts and max(counts) > 1 else ""
+    elif counts and max(counts) > 1:
+        pooled = f" (bins summed over {max(counts)} seeds)"
     default = f"Reliability on val{pooled}: above the diagonal under-confident, below over-confident"
     fig.suptitle(title or default, fontsize=9)
     fig.tight_layout()
