@@ -266,8 +266,10 @@ class Trainer:
 
     # --------------------------------------------------------------- training
     def fit(self) -> TrainResult:
-        t0 = time.time()
         start = self._setup()
+        # The clock starts after the set-up: a first run there may generate the world or build
+        # the stand-in backbone and teacher (minutes), which are not the run's training time.
+        t0 = time.time()
         # A run's minutes mean little without the machine's speed (these VMs differ up to 3x).
         reference_before = reference_matmul(self.device) if self.dist.is_main else None
         result = TrainResult(

@@ -207,6 +207,24 @@ def test_each_training_process_appends_its_steps_and_machine_speed_to_sessions_j
     assert 0 < s["seconds"] and s["started_utc"].endswith("Z")
 
 
+def test_a_runs_seconds_leave_out_its_set_up(tiny_world, tmp_path, monkeypatch):
+    """Building the world or the stand-ins on first use is set-up, not the run's training time."""
+    import time
+
+    real = trainer_mod.resolve_init
+
+    def slow_init(*args, **kwargs):
+        time.sleep(2.0)  # a stand-in built on first use
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_mod, "resolve_init", slow_init)
+    t0 = time.time()
+    result = Trainer(make_cfg(tiny_world, tmp_path / "run"), log=lambda m: None).fit()
+    wall = time.time() - t0
+    assert 0 < result.seconds <= wall - 2.0
+    assert result.session["seconds"] == pytest.approx(result.seconds, abs=0.1)
+
+
 def test_an_unreadable_sessions_json_is_set_aside_not_lost(tmp_path):
     from bevkit.train.trainer import _earlier_sessions
 
