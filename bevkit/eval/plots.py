@@ -41,17 +41,29 @@ __all__ = [
 ]
 
 PREVIEW_FORMAT = 1
-# The visibility setting each task is ranked by in the pictures (the paper's pedestrian and lane tables).
-_HEADLINE_VIS = {"vehicle": 1, "pedestrian": 2}
+# The visibility settings each task is drawn at, its headline first: the paper's vehicle table
+# gives both settings and its pedestrian table vis>=2 (protocol.md); issue 13's targets are at vis>=2.
+_CHART_VIS = {"vehicle": (2, 1), "pedestrian": (2,)}
 # A chart's rows: ``(label, result)``, or ``(label, [its seeds' results])``.
 ChartRows = list[tuple[str, dict | list[dict]]]
 
 
+def chart_visibilities(task: str) -> tuple[int, ...]:
+    """The ``min_visibility`` settings a chart draws ``task`` at, its headline first: vehicles at
+    vis>=2 and without the filter, map layers at 1 (they have no visibility), objects at 2."""
+    if task in _CHART_VIS:
+        return _CHART_VIS[task]
+    return (1,) if task in MAP_TASKS else (2,)
+
+
 def headline_visibility(task: str) -> int:
-    """The ``min_visibility`` of a task's headline number: 1 for vehicle and map layers, else 2."""
-    if task in _HEADLINE_VIS:
-        return _HEADLINE_VIS[task]
-    return 1 if task in MAP_TASKS else 2
+    """The ``min_visibility`` of a task's headline number: 1 for map layers, else 2 (protocol.md)."""
+    return chart_visibilities(task)[0]
+
+
+def _chart_groups(tasks) -> list[tuple[str, int]]:
+    """``(task, min_visibility)`` for each group (bars) or panel (latency) of a chart."""
+    return [(task, vis) for task in tasks for vis in chart_visibilities(task)]
 
 
 def _save_figure(fig: Figure, path: str | Path, dpi: int = 100) -> Path:
@@ -296,9 +308,11 @@ def plot_class_predictions(
 
 
 # ----------------------------------------------------------------------------- charts
-def _headline_iou(result: dict, task: str) -> float | None:
-    """The IoU (%) the result's threshold rule reports (IoU at 0.5 for a result without a rule)."""
-    entry = result["iou"].get(task, {}).get(entry_key(task, headline_visibility(task)))
+def _headline_iou(result: dict, task: str, vis: int | None = None) -> float | None:
+    """The IoU (%) the result's threshold rule reports (IoU at 0.5 for a result without a rule),
+    at ``vis`` (default: the task's headline visibility)."""
+    vis = headline_visibility(task) if vis is None else vis
+    entry = result["iou"].get(task, {}).get(entry_key(task, vis))
     v = None if entry is None else (entry["rule"]["iou"] if "rule" in entry else entry.get("iou@0.5"))
     return None if v is None else 100.0 * v
 
@@ -308,13 +322,13 @@ def _iou_axis_label(rows: ChartRows) -> str:
     return "IoU at 0.5 (%)" if rules == ["fixed"] else f"IoU, threshold {' / '.join(rules)} (%)"
 
 
-def _task_label(task: str) -> str:
+def _task_label(task: str, vis: int | None = None) -> str:
     """A chart's name for a task, with the visibility setting its bars show (map layers have none)."""
     if task.startswith("pon/"):
         return task[len("pon/") :].replace("_", " ")
     if task in MAP_TASKS:
         return task
-    vis = headline_visibility(task)
+    vis = headline_visibility(task) if vis is None else vis
     return f"{task} (no filter)" if vis == 1 else f"{task} (vis>={vis})"
 
 
@@ -323,10 +337,13 @@ def _row_results(row_results: dict | list[dict]) -> list[dict]:
     return list(row_results) if isinstance(row_results, list | tuple) else [row_results]
 
 
-def seed_iou(row_results: dict | list[dict], task: str) -> tuple[float | None, float | None, int]:
-    """``(mean, std, n)`` of a row's headline IoU (%) over its seeds' results, as the tables
-    compute it (the sample std, ddof=1; None for a single run); ``(None, None, 0)`` without one."""
-    values = [v for v in (_headline_iou(r, task) for r in _row_results(row_results)) if v is not None]
+def seed_iou(
+    row_results: dict | list[dict], task: str, vis: int | None = None
+) -> tuple[float | None, float | None, int]:
+    """``(mean, std, n)`` of a row's IoU (%) at ``vis`` (default: the headline visibility) over
+    its seeds' results, as the tables compute it (the sample std, ddof=1; None for a single
+    run); ``(None, None, 0)`` without one."""
+    values = [v for v in (_headline_iou(r, task, vis) for r in _row_results(row_results)) if v is not None]
     if not values:
         return None, None, 0
     mean, std = mean_std(values)
@@ -350,19 +367,19 @@ def iou_bars_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
 
     A row of several seeds' results is drawn at their mean with a ``± std`` error bar, as the
     tables print it. The IoU is the one the results' threshold rule reports (at 0.5 under
-    ``fixed``).
+    ``fixed``). Vehicles get two groups, at vis>=2 and without the filter, as the paper's table.
     """
-    tasks = list(tasks)
-    if not rows or not tasks:
+    groups = _chart_groups(tasks)
+    if not rows or not groups:
         raise ValueError("plot_iou_bars needs at least one row and one task")
-    fig = Figure(figsize=(1.6 + 1.3 * len(tasks) * max(1, len(rows)) / 2, 3.6), dpi=100)
+    fig = Figure(figsize=(1.6 + 1.3 * len(groups) * max(1, len(rows)) / 2, 3.6), dpi=100)
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / len(rows)
     cmap = _row_colors(len(rows))
     top = 1.0
     for k, (label, results) in enumerate(rows):
-        stats = [seed_iou(results, t) for t in tasks]
-        xs = np.arange(len(tasks)) + (k - (len(rows) - 1) / 2) * width
+        stats = [seed_iou(results, task, vis) for task, vis in groups]
+        xs = np.arange(len(groups)) + (k - (len(rows) - 1) / 2) * width
         heights = [0.0 if mean is None else mean for mean, _, _ in stats]
         spreads = [0.0 if std is None else std for _, std, _ in stats]
         bars = ax.bar(xs, heights, width=width * 0.95, label=label, color=cmap[k])
@@ -380,8 +397,8 @@ def iou_bars_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
                 textcoords="offset points",
             )
             top = max(top, bar.get_height() + spread)
-    ax.set_xticks(np.arange(len(tasks)))
-    ax.set_xticklabels([_task_label(t) for t in tasks], fontsize=9)
+    ax.set_xticks(np.arange(len(groups)))
+    ax.set_xticklabels([_task_label(task, vis) for task, vis in groups], fontsize=9)
     ax.set_ylabel(_iou_axis_label(rows) + _seeds_note(rows), fontsize=8)
     ax.set_ylim(0, top * 1.2)
     ax.legend(fontsize=8, frameon=False)
@@ -394,17 +411,18 @@ def iou_bars_figure(rows: ChartRows, tasks, *, title: str = "") -> Figure:
 
 def plot_iou_vs_latency(rows: ChartRows, tasks, out_path: str | Path, *, title: str = "") -> Path:
     """IoU (%, the results' threshold rule) against batch-1 latency (ms): a panel per task, a dot
-    per row; a row of several seeds at the means of both, with ``± std`` error bars."""
-    tasks = list(tasks)
-    if not rows or not tasks:
+    per row; a row of several seeds at the means of both, with ``± std`` error bars. Vehicles
+    get two panels, at vis>=2 and without the filter."""
+    groups = _chart_groups(tasks)
+    if not rows or not groups:
         raise ValueError("plot_iou_vs_latency needs at least one row and one task")
-    fig = Figure(figsize=(3.4 * len(tasks), 3.4), dpi=100)
+    fig = Figure(figsize=(3.4 * len(groups), 3.4), dpi=100)
     colors = _row_colors(len(rows))
     device = _row_results(rows[0][1])[0].get("device", "?").split(" (")[0]
-    for j, task in enumerate(tasks):
-        ax = fig.add_subplot(1, len(tasks), j + 1)
+    for j, (task, vis) in enumerate(groups):
+        ax = fig.add_subplot(1, len(groups), j + 1)
         for k, (label, results) in enumerate(rows):
-            iou, iou_std, _ = seed_iou(results, task)
+            iou, iou_std, _ = seed_iou(results, task, vis)
             latencies = [r["latency_ms"] for r in _row_results(results) if r.get("latency_ms") is not None]
             if iou is None or not latencies:
                 continue
@@ -416,7 +434,7 @@ def plot_iou_vs_latency(rows: ChartRows, tasks, out_path: str | Path, *, title: 
             ax.annotate(label, (latency, iou), fontsize=7, xytext=(4, 3), textcoords="offset points")
         ax.set_xlabel(f"latency (ms, batch 1, {device})")
         ax.set_ylabel(_iou_axis_label(rows) + _seeds_note(rows), fontsize=8)
-        ax.set_title(_task_label(task), fontsize=9)
+        ax.set_title(_task_label(task, vis), fontsize=9)
         ax.grid(alpha=0.3)
         ax.margins(x=0.25, y=0.25)
     if title:

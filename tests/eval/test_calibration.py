@@ -77,8 +77,8 @@ def test_empty_bins_and_no_positives_give_nan_not_an_error():
 
 
 def seed_bins(cells, positives, prob_sum) -> dict:
-    """A result holding only vehicle reliability bins at the charts' headline visibility (no filter)."""
-    return {"calibration": {"vehicle": {visibility_key(1): calibration_summary(cells, positives, prob_sum)}}}
+    """A result holding only vehicle reliability bins at the charts' headline visibility (vis>=2)."""
+    return {"calibration": {"vehicle": {visibility_key(2): calibration_summary(cells, positives, prob_sum)}}}
 
 
 def test_the_reliability_picture_draws_the_seeds_bins_summed():
