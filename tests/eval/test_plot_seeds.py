@@ -81,13 +81,18 @@ def test_the_latency_chart_accepts_rows_of_seeds(tmp_path):
 
 
 def test_the_latency_chart_has_a_panel_per_visibility_setting(monkeypatch):
-    drawn = {}
-    monkeypatch.setattr(plots, "_save_figure", lambda fig, path: drawn.setdefault("fig", fig) and path)
-    plot_iou_vs_latency(list(SEEDS.items()), ["vehicle", "lane"], "unused.png")
-    axes = drawn["fig"].axes
+    figures = []
+
+    def keep_figure(fig, path):
+        figures.append(fig)
+        return path
+
+    monkeypatch.setattr(plots, "_save_figure", keep_figure)
+    plot_iou_vs_latency(list(SEEDS.items()), ["vehicle", "lane"], "not-written.png")
+    axes = figures[0].axes
     assert [ax.get_title() for ax in axes] == ["vehicle (vis>=2)", "vehicle (no filter)", "lane"]
     # lss's dot in the no-filter panel stands at its no-filter mean, 2.0 (not the vis>=2 12.0)
-    (lss_dot, _) = axes[1].lines[:2]
+    lss_dot = axes[1].lines[0]
     assert list(lss_dot.get_ydata()) == [pytest.approx(2.0)]
 
 
