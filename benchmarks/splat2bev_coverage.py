@@ -1,4 +1,4 @@
-"""How much of the ground-truth vehicle cells Splat2BEV's top-down splat covers, by scale rule.
+"""How much of the ground-truth vehicle (or pedestrian) cells the top-down splat covers, by scale rule.
 
 Oracle Gaussians (one per pixel of the Gaussian grid, at the exact reference depth, opacity 1,
 identity rotation, every scale at the middle of ``[scale_min, scale_max]``; see
@@ -10,7 +10,8 @@ opacities alone in place of the oracle's: which of them bounds the coverage.
 
 Run (the synthetic demo world, generated on first use; the validation split):
 
-    .venv/bin/python benchmarks/splat2bev_coverage.py [--max-samples 60] [--checkpoint last.pt] [override ...]
+    .venv/bin/python benchmarks/splat2bev_coverage.py [--max-samples 60] [--checkpoint last.pt] \
+        [--task pedestrian] [override ...]
 
 Overrides are ``bevkit train`` ones (``transform.gaussian_stride=4``, ``preset=paper``, ...).
 """
@@ -43,20 +44,20 @@ CANDIDATES = [
 METRE_CANDIDATES = (0.5, 1.0)
 
 
-def isotropic_coverage(batches, config, grid, sigma: float) -> float:
+def isotropic_coverage(batches, config, grid, sigma: float, task: str = "vehicle") -> float:
     """The oracle's coverage with every Gaussian an isotropic ``sigma`` (metres) ball."""
     covered = total = 0.0
     for batch in batches:
         g = oracle_batch_gaussians(batch, config)
         eye = torch.eye(3, dtype=g.covariances.dtype).expand_as(g.covariances)
         g = dataclasses.replace(g, covariances=eye * sigma**2)
-        c, t = coverage_counts(g, batch, grid, config.bev_camera_height)
+        c, t = coverage_counts(g, batch, grid, config.bev_camera_height, task=task)
         covered, total = covered + c, total + t
     return covered / total
 
 
 @torch.no_grad()
-def learned_coverage(checkpoint: str, batches) -> dict[str, float]:
+def learned_coverage(checkpoint: str, batches, task: str = "vehicle") -> dict[str, float]:
     """The learned generator's coverage, and with one part of its Gaussians swapped for the
     oracle's (same grid, same order; opacity 1 wherever the reference has depth): which of the
     means (its depth), the covariances (scale rule, scales, rotations) or the opacities bounds it."""
@@ -84,7 +85,7 @@ def learned_coverage(checkpoint: str, batches) -> dict[str, float]:
             ),
         }
         for name, g in variants.items():
-            c, t = coverage_counts(g, batch, vt.grid, vt.config.bev_camera_height)
+            c, t = coverage_counts(g, batch, vt.grid, vt.config.bev_camera_height, task=task)
             total = counts.setdefault(name, [0.0, 0.0])
             total[0], total[1] = total[0] + c, total[1] + t
     return {name: c / t for name, (c, t) in counts.items()}
@@ -97,18 +98,23 @@ def main() -> None:
     parser.add_argument("--max-samples", type=int, default=None, help="validation samples (default: all)")
     parser.add_argument("--checkpoint", default=None, help="also the learned coverage of this checkpoint")
     parser.add_argument("--only", default="", help="measure only the candidates whose name contains this")
+    parser.add_argument(
+        "--task", default="vehicle", help="whose cells to cover: vehicle (default) or pedestrian"
+    )
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
-    cfg = build_config(["transform=splat2bev", "data.depth_source=exact", *args.overrides])
+    cfg = build_config(
+        ["transform=splat2bev", "data.depth_source=exact", f"task={args.task}", *args.overrides]
+    )
     root, version = resolve_data_root(cfg)
     val = build_dataset(cfg, cfg.data.val_split, train=False, root=root, version=version)
     n = len(val) if args.max_samples is None else min(args.max_samples, len(val))
     loader = DataLoader(torch.utils.data.Subset(val, range(n)), batch_size=2, collate_fn=collate_samples)
     start = time.perf_counter()
     batches = list(loader)
-    cells = sum(float(((t.seg > 0.5) & t.valid).sum()) for t in (b.targets["vehicle"] for b in batches))
+    cells = sum(float(((t.seg > 0.5) & t.valid).sum()) for t in (b.targets[args.task] for b in batches))
     print(
-        f"{n} validation samples of {root} ({version}), {cells:.0f} vehicle cells; loaded in "
+        f"{n} validation samples of {root} ({version}), {cells:.0f} {args.task} cells; loaded in "
         f"{time.perf_counter() - start:.0f} s"
     )
     grid = cfg.data.grid
@@ -117,15 +123,15 @@ def main() -> None:
             continue
         config = dataclasses.replace(cfg.transform, **overrides)
         start = time.perf_counter()
-        value = oracle_coverage(batches, config, grid)
+        value = oracle_coverage(batches, config, grid, task=args.task)
         print(f"oracle, {name:34s} {value:6.3f}   ({time.perf_counter() - start:.0f} s)")
     for sigma in METRE_CANDIDATES if args.only in "isotropic" else ():
-        value = isotropic_coverage(batches, cfg.transform, grid, sigma)
+        value = isotropic_coverage(batches, cfg.transform, grid, sigma, args.task)
         print(f"oracle, {f'isotropic {sigma:.2f} m':34s} {value:6.3f}")
     if args.checkpoint:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            for name, value in learned_coverage(args.checkpoint, batches).items():
+            for name, value in learned_coverage(args.checkpoint, batches, args.task).items():
                 print(f"{name:50s} {value:6.3f}   ({args.checkpoint})")
 
 

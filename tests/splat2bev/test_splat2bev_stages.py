@@ -225,6 +225,42 @@ def test_after_stage_reports_reconstruction_after_pretraining_and_saves_pictures
     assert model.view_transform.after_stage("joint", model, [], tmp_path) == {}
 
 
+def test_the_report_covers_each_object_task_with_its_own_targets(model):
+    import dataclasses
+
+    from bevkit.transforms.splat2bev.bev_splat import bev_alpha
+    from bevkit.transforms.splat2bev.report import oracle_batch_gaussians, reconstruction_report
+
+    batch = small_batch(grid=GRID)
+    vehicle = batch.targets["vehicle"]
+    X, Y = GRID.shape
+    # Pedestrian cells elsewhere than the vehicle's: a 2 x 2 block ahead, a 1 x 3 strip behind.
+    seg = torch.zeros_like(vehicle.seg)
+    seg[:, :, X // 2 + 3 : X // 2 + 5, Y // 2 : Y // 2 + 2] = 1.0
+    seg[:, :, X // 2 - 12, Y // 2 - 1 : Y // 2 + 2] = 1.0
+    pedestrian = dataclasses.replace(vehicle, seg=seg, center=seg.clone())
+    batch = dataclasses.replace(batch, targets={"vehicle": vehicle, "pedestrian": pedestrian})
+
+    report = reconstruction_report(model, [batch])
+    vt, c = model.view_transform, model.view_transform.config
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        splats = {
+            "": vt.generate(model.transform_inputs(batch))[0],
+            "_oracle": oracle_batch_gaussians(batch, c),
+        }
+        for suffix, gaussians in splats.items():
+            covered = bev_alpha(gaussians, GRID, c.bev_camera_height) > 0.5  # [B, X, Y]
+            for task, target in (("vehicle", vehicle), ("pedestrian", pedestrian)):
+                cells = target.seg[:, 0] > 0.5
+                expected = float((covered & cells).sum()) / float(cells.sum())
+                assert report[f"{task}_coverage{suffix}"] == pytest.approx(expected), (task, suffix)
+    model.train(was_training)
+    # The two tasks' figures are their own cells', not one task's twice (these cells differ).
+    assert report["pedestrian_coverage_oracle"] != report["vehicle_coverage_oracle"]
+
+
 def test_pictures_hook_draws_one_batch_mid_stage_as_the_stage_end_does(model, tmp_path):
     import numpy as np
     from PIL import Image

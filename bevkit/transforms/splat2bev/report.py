@@ -2,9 +2,9 @@
 
 :func:`reconstruction_report` re-renders every validation sample into its input views and
 returns PSNR, depth AbsRel and delta < 1.25 against the reference depth (see :mod:`.metrics`),
-and the share of ground-truth vehicle cells that the top-down splat covers (accumulated alpha
-> 0.5), for the generator's Gaussians and for oracle Gaussians at the reference depth under the
-same scale rule (:func:`oracle_batch_gaussians`). It needs a
+and the share of ground-truth vehicle (and pedestrian) cells that the top-down splat covers
+(accumulated alpha > 0.5), for the generator's Gaussians and for oracle Gaussians at the
+reference depth under the same scale rule (:func:`oracle_batch_gaussians`). It needs a
 :class:`~bevkit.transforms.bev_model.BEVModel` (the generator reads the shared backbone's
 features) and batches of :class:`~bevkit.data.batch.Batch`.
 """
@@ -26,8 +26,9 @@ from .rerender import reference_depth, reference_views
 
 __all__ = ["reconstruction_report", "oracle_batch_gaussians", "coverage_counts", "oracle_coverage"]
 
-#: The task whose cells the coverage counts.
-COVERAGE_TASK = "vehicle"
+#: The tasks whose cells the coverage counts, where a batch has their targets: vehicles (issue
+#: 13's figure) and pedestrians, whose 1-2 cells are the hardest to cover from above.
+COVERAGE_TASKS = ("vehicle", "pedestrian")
 
 
 def oracle_batch_gaussians(batch: Batch, config: Splat2BEVConfig, *, opacity: float = 1.0) -> Gaussians:
@@ -54,26 +55,39 @@ def oracle_batch_gaussians(batch: Batch, config: Splat2BEVConfig, *, opacity: fl
     )
 
 
-def coverage_counts(
-    gaussians: Gaussians, batch: Batch, grid: BEVGrid, camera_height: float, *, backend: str = "auto"
-) -> tuple[float, float]:
-    """Covered and total ground-truth :data:`COVERAGE_TASK` cells of a batch (``bev_coverage_counts``)."""
-    target = batch.targets[COVERAGE_TASK]
-    alpha = bev_alpha(gaussians, grid, camera_height, backend=backend)
+def _task_counts(alpha: torch.Tensor, batch: Batch, task: str) -> tuple[float, float]:
+    """Covered and total ground-truth ``task`` cells of a batch under the splat's ``alpha [B, X, Y]``."""
+    target = batch.targets[task]
     covered, total = bev_coverage_counts(alpha, target.seg[:, 0], target.valid[:, 0])
     return float(covered.sum()), float(total.sum())
 
 
+def coverage_counts(
+    gaussians: Gaussians,
+    batch: Batch,
+    grid: BEVGrid,
+    camera_height: float,
+    *,
+    task: str = "vehicle",
+    backend: str = "auto",
+) -> tuple[float, float]:
+    """Covered and total ground-truth ``task`` cells of a batch (``bev_coverage_counts``)."""
+    alpha = bev_alpha(gaussians, grid, camera_height, backend=backend)
+    return _task_counts(alpha, batch, task)
+
+
 @torch.no_grad()
 def oracle_coverage(
-    batches: Iterable[Batch], config: Splat2BEVConfig, grid: BEVGrid, *, device=None
+    batches: Iterable[Batch], config: Splat2BEVConfig, grid: BEVGrid, *, task: str = "vehicle", device=None
 ) -> float:
-    """The oracle's pooled vehicle coverage over ``batches`` (NaN when they hold no vehicle cell)."""
+    """The oracle's pooled ``task`` coverage over ``batches`` (NaN when they hold no such cell)."""
     covered = total = 0.0
     for batch in batches:
         batch = batch.to(device) if device is not None else batch
         g = oracle_batch_gaussians(batch, config)
-        c, t = coverage_counts(g, batch, grid, config.bev_camera_height, backend=config.render_backend)
+        c, t = coverage_counts(
+            g, batch, grid, config.bev_camera_height, task=task, backend=config.render_backend
+        )
         covered, total = covered + c, total + t
     return covered / total if total else float("nan")
 
@@ -82,13 +96,14 @@ def oracle_coverage(
 def reconstruction_report(
     model, batches: Iterable[Batch], *, device=None, max_batches: int | None = None
 ) -> dict[str, float]:
-    """PSNR of the re-rendered views, depth AbsRel / delta < 1.25 and the vehicle coverage over ``batches``.
+    """PSNR of the re-rendered views, depth AbsRel / delta < 1.25 and the BEV coverage over ``batches``.
 
     Returns:
-        ``{"psnr", "abs_rel", "delta1", "views"}``, plus ``"vehicle_coverage"`` (the generator's
-        Gaussians) and ``"vehicle_coverage_oracle"`` (oracle Gaussians at the reference depth) when
-        the batches have vehicle targets with at least one cell. The depth metrics and the oracle
-        are NaN or absent when the batches carry no reference depth (``data.depth_source`` unset).
+        ``{"psnr", "abs_rel", "delta1", "views"}``, plus ``"<task>_coverage"`` (the generator's
+        Gaussians) and ``"<task>_coverage_oracle"`` (oracle Gaussians at the reference depth) for
+        each of :data:`COVERAGE_TASKS` whose targets the batches have, with at least one cell.
+        The depth metrics and the oracle are NaN or absent when the batches carry no reference
+        depth (``data.depth_source`` unset).
     """
     was_training = model.training
     model.eval()
@@ -96,7 +111,7 @@ def reconstruction_report(
     c: Splat2BEVConfig = vt.config
     stride = c.render_stride
     meter = ReconstructionMeter()
-    counts = {"vehicle_coverage": [0.0, 0.0], "vehicle_coverage_oracle": [0.0, 0.0]}
+    counts: dict[str, list[float]] = {}
     try:
         for i, batch in enumerate(batches):
             if max_batches is not None and i >= max_batches:
@@ -111,18 +126,29 @@ def reconstruction_report(
             if batch.depth is not None:
                 ref, valid = reference_depth(batch.depth, batch.depth_valid, stride, c.depth_min_valid)
             meter.update(renders.colour, target, renders.depth, ref, valid)
-            if COVERAGE_TASK in batch.targets:
-                splats = {"vehicle_coverage": gaussians}
-                if batch.depth is not None:
-                    splats["vehicle_coverage_oracle"] = oracle_batch_gaussians(batch, c)
-                for key, g in splats.items():
-                    covered, total = coverage_counts(
-                        g, batch, vt.grid, c.bev_camera_height, backend=c.render_backend
-                    )
-                    counts[key][0] += covered
-                    counts[key][1] += total
+            _add_coverage(counts, gaussians, batch, vt.grid, c)
     finally:
         model.train(was_training)
     out = meter.compute()
     out.update({k: covered / total for k, (covered, total) in counts.items() if total > 0})
     return out
+
+
+def _add_coverage(
+    counts: dict, gaussians: Gaussians, batch: Batch, grid: BEVGrid, c: Splat2BEVConfig
+) -> None:
+    """Add a batch's covered and total cells to ``counts["<task>_coverage[_oracle]"]``, for the
+    generator's Gaussians and (with reference depth) the oracle's; one splat serves every task."""
+    tasks = [task for task in COVERAGE_TASKS if task in batch.targets]
+    if not tasks:
+        return
+    splats = {"": gaussians}
+    if batch.depth is not None:
+        splats["_oracle"] = oracle_batch_gaussians(batch, c)
+    for suffix, g in splats.items():
+        alpha = bev_alpha(g, grid, c.bev_camera_height, backend=c.render_backend)
+        for task in tasks:
+            covered, total = _task_counts(alpha, batch, task)
+            entry = counts.setdefault(f"{task}_coverage{suffix}", [0.0, 0.0])
+            entry[0] += covered
+            entry[1] += total

@@ -219,10 +219,11 @@ class Splat2BEVTransform(ViewTransform):
 
         After ``pretrain`` it returns the validation PSNR of the re-rendered views and depth
         AbsRel / delta < 1.25 (``recon/psnr``, ``recon/abs_rel``, ``recon/delta1``), and the share of
-        ground-truth vehicle cells the top-down splat covers, of the generator's Gaussians and of
-        oracle ones at the reference depth (``recon/vehicle_coverage``, ``recon/vehicle_coverage_oracle``;
-        :mod:`.report`); after every stage it saves :meth:`pictures` of the first batch under
-        ``out_dir/<stage>/`` when given.
+        ground-truth vehicle (and pedestrian) cells the top-down splat covers, of the generator's
+        Gaussians and of oracle ones at the reference depth (``recon/vehicle_coverage``,
+        ``recon/vehicle_coverage_oracle``, ``recon/pedestrian_coverage``, ...; :mod:`.report`);
+        after every stage it saves :meth:`pictures` of the first batch under ``out_dir/<stage>/``
+        when given.
 
         Args:
             stage_name: the stage that just ended.
