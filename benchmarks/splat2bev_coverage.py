@@ -99,7 +99,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="also the learned coverage of this checkpoint")
     parser.add_argument("--only", default="", help="measure only the candidates whose name contains this")
     parser.add_argument(
-        "--task", default="vehicle", help="whose cells to cover: vehicle (default) or pedestrian"
+        "--task", default="vehicle", choices=["vehicle", "pedestrian"], help="whose cells to cover"
     )
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
