@@ -182,6 +182,9 @@ class TrainConfig:
     device: str = "auto"  # "auto", "cpu", "cuda", "cuda:1", ...
     out_dir: str | None = None  # None: runs/<transform>-<task>
     resume: str = "auto"  # "auto" (latest checkpoint in out_dir), "never", or a checkpoint path
+    # A fresh run's model starts from another run's checkpoint (every tensor whose name and shape
+    # match; bevkit.train.init_from). None: the usual initialisation. A resume takes precedence.
+    init_from: str | None = None
     stages: list[str] | None = None  # a subset of the transform's stages, e.g. [head,joint]
     val_every: int = 1  # epochs; 0 = at the end of each stage only (what bevkit compare uses)
     log_every: int = 10  # steps between metrics.csv / TensorBoard rows of the training loss

@@ -113,6 +113,7 @@ _ADDED_FIELDS = {
     ("train", "budget"): "steps",
     ("train", "epochs_scale"): 1,
     ("loss", "multiclass"): "pon_bce",
+    ("train", "init_from"): None,
 }
 # Top-level fields added likewise (``setting``: every earlier run was a surround one).
 _ADDED_TOP = {"setting": "surround"}

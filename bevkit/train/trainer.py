@@ -42,6 +42,7 @@ from bevkit.transforms.base import ViewTransform
 
 from .checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .distributed import DistInfo, ShardedEpochSampler, cleanup_distributed, init_distributed
+from .init_from import initialise_from
 from .metrics_log import MetricLogger
 from .optim import make_optimizer, make_scheduler
 from .stages import apply_frozen_modes, configure_stage, resolve_stages
@@ -179,7 +180,7 @@ class Trainer:
         # into every eval result); it is not hashed, so run keys stay those of what was asked for.
         backbone = replace(cfg.model.backbone, init_resolved=init.backbone, init_sha256=init.backbone_sha256)
         self.cfg = cfg = replace(cfg, model=replace(cfg.model, backbone=backbone))
-        self.init = init.record
+        self.init = dict(init.record)
         self.model = build_model(cfg, init=init).to(self.device)
         self.stages = resolve_stages(self.model.view_transform.stages(), cfg.train)
         self.notes = {str(k): str(v) for k, v in self.model.view_transform.run_notes().items()}
@@ -205,6 +206,8 @@ class Trainer:
     def _resume_position(self) -> _Position:
         resume = self._find_resume()
         if resume is None:
+            if self.cfg.train.init_from:
+                self.init["train.init_from"] = initialise_from(self.model, self.cfg.train.init_from)
             return _Position()
         ckpt = load_checkpoint(
             resume,
@@ -213,6 +216,9 @@ class Trainer:
             map_location=self.device,
         )
         self.model.load_state_dict(ckpt["model"])
+        # The run's own checkpoint holds the initialised weights; keep the record of where they came from.
+        if "train.init_from" in ckpt.get("init", {}):
+            self.init["train.init_from"] = ckpt["init"]["train.init_from"]
         names = [s.name for s in self.stages]
         if ckpt["stage"] not in names:
             raise ConfigError(
