@@ -55,13 +55,13 @@ def initialise_from(model: torch.nn.Module, path: str | Path) -> dict:
         ConfigError: no tensor of the checkpoint fits the model.
     """
     ckpt = load_checkpoint(path)
-    source = ckpt["model"]
+    source = ckpt.get("model") if isinstance(ckpt.get("model"), dict) else {}
     own = model.state_dict()
     fits = {k: v for k, v in source.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
     if not fits:
         raise ConfigError(
             f"train.init_from={path}: none of its {len(source)} tensors fits this model "
-            f"(it is a {ckpt['transform']!r} checkpoint); give a checkpoint of a run with the same "
+            f"(it is a {ckpt.get('transform')!r} checkpoint); give a checkpoint of a run with the same "
             "backbone or transform"
         )
     model.load_state_dict(fits, strict=False)
@@ -79,9 +79,9 @@ def initialise_from(model: torch.nn.Module, path: str | Path) -> dict:
     return {
         "path": str(path),
         "sha256": file_sha256(path),
-        "transform": str(ckpt["transform"]),
-        "stage": str(ckpt["stage"]),
-        "step": int(ckpt["step"]),
+        "transform": str(ckpt.get("transform")),
+        "stage": str(ckpt.get("stage")),
+        "step": int(ckpt.get("step", 0)),
         "loaded": len(fits),
         "fresh": fresh,
     }

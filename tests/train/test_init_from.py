@@ -107,6 +107,9 @@ def test_bad_init_files_are_one_line_errors(tiny_world, tmp_path):
         _fresh_model(tiny_world, tmp_path / "b", f"train.init_from={alien}")
     assert "\n" not in str(err.value)
     assert not (tmp_path / "b").exists()  # nothing written for a run that could not start
+    torch.save({"format": 1, "transform": "x"}, alien)  # no weights at all
+    with pytest.raises(ConfigError, match="none of its 0 tensors fits this model"):
+        _fresh_model(tiny_world, tmp_path / "c", f"train.init_from={alien}")
 
 
 def test_a_three_head_run_from_a_pedestrian_only_one_names_the_two_new_heads(tiny_world, tmp_path):
