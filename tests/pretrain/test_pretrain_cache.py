@@ -26,6 +26,7 @@ from bevkit.pretrain import (
 )
 from bevkit.pretrain import loop as loop_mod
 from bevkit.transforms.splat2bev.monocular import build_vit, load_vit_checkpoint
+from tests.interrupt import interrupted_at_call
 
 PROTOCOL = Protocol(input_size=(64, 128))
 
@@ -128,22 +129,12 @@ def test_an_interrupted_pretraining_resumes_to_the_uninterrupted_weights(
     straight = fresh()
     train_dense_net(straight, dataset, recipe, identity=identity, progress=False, num_workers=0)
 
-    real, calls = loop_mod.dense_losses, {"n": 0}
-
-    def interrupt_at_third(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
     partial = tmp_path / "partial.pt"
-    monkeypatch.setattr(loop_mod, "dense_losses", interrupt_at_third)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_at_call(monkeypatch, loop_mod, "dense_losses"):
         train_dense_net(
             fresh(), dataset, recipe, identity=identity, partial=partial, progress=False, num_workers=0
         )
     assert torch.load(partial, weights_only=True)["step"] == 2
-    monkeypatch.setattr(loop_mod, "dense_losses", real)
     resumed = fresh()  # a new process: the same seeded start, then the partial checkpoint
     train_dense_net(
         resumed, dataset, recipe, identity=identity, partial=partial, progress=False, num_workers=0

@@ -9,6 +9,7 @@ from bevkit.io import file_sha256
 from bevkit.train import trainer as trainer_mod
 from bevkit.train.checkpoint import CheckpointError
 from bevkit.train.trainer import Trainer
+from tests.interrupt import interrupted_at_call
 from tests.tiny_run import tiny_overrides
 
 
@@ -69,20 +70,10 @@ def test_an_interrupted_run_resumes_with_the_record_of_its_start(
 ):
     out = tmp_path / "run"
     cfg = make_cfg(tiny_world, out, "task=ped", "train.epochs=2", f"train.init_from={three_heads}")
-    real, calls = trainer_mod.compute_loss, {"n": 0}
-
-    def interrupt_at_third(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(trainer_mod, "compute_loss", interrupt_at_third)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_at_call(monkeypatch, trainer_mod, "compute_loss"):
         Trainer(cfg, log=lambda m: None).fit()
     saved = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
     assert saved["step"] == 2 and saved["init"]["train.init_from"]["sha256"] == file_sha256(three_heads)
-    monkeypatch.setattr(trainer_mod, "compute_loss", real)
     # The resumed process loads its own checkpoint, not the initialisation, and keeps the record.
     assert Trainer(cfg, log=lambda m: None).fit().steps == 4
     resumed = torch.load(out / "checkpoints" / "last.pt", weights_only=True)

@@ -9,6 +9,7 @@ from bevkit.config import ConfigError, build_config
 from bevkit.train import trainer as trainer_mod
 from bevkit.train.checkpoint import CheckpointError, load_checkpoint
 from bevkit.train.trainer import Trainer, TrainingDiverged
+from tests.interrupt import interrupted_at_call
 from tests.tiny_run import tiny_overrides
 
 
@@ -41,21 +42,10 @@ def test_resume_after_interrupt_matches_uninterrupted_run(tiny_world, tmp_path, 
     Trainer(straight, log=lambda m: None).fit()
 
     cfg = make_cfg(tiny_world, tmp_path / "b", "train.epochs=2")
-    real = trainer_mod.compute_loss
-    calls = {"n": 0}
-
-    def interrupt_at_third(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(trainer_mod, "compute_loss", interrupt_at_third)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_at_call(monkeypatch, trainer_mod, "compute_loss"):
         Trainer(cfg, log=lambda m: None).fit()
     saved = torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=True)
     assert saved["step"] == 2 and saved["epoch"] == 1 and saved["batch_in_epoch"] == 0
-    monkeypatch.setattr(trainer_mod, "compute_loss", real)
     result = Trainer(cfg, log=lambda m: None).fit()
     assert result.steps == 4
     a = torch.load(tmp_path / "a" / "checkpoints" / "last.pt", weights_only=True)["model"]
@@ -177,20 +167,9 @@ def test_each_training_process_appends_its_steps_and_machine_speed_to_sessions_j
 
     run = tmp_path / "run"
     cfg = make_cfg(tiny_world, run, "train.epochs=2")
-    real = trainer_mod.compute_loss
-    calls = {"n": 0}
-
-    def interrupt_at_third(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(trainer_mod, "compute_loss", interrupt_at_third)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_at_call(monkeypatch, trainer_mod, "compute_loss"):
         Trainer(cfg, log=lambda m: None).fit()
     assert not (run / "sessions.json").exists()  # an interrupted process records nothing
-    monkeypatch.setattr(trainer_mod, "compute_loss", real)
     earlier = {"from_step": 0, "to_step": 2, "note": "an earlier process's entry, kept"}
     (run / "sessions.json").write_text(json.dumps([earlier]))
     resumed = Trainer(cfg, log=lambda m: None).fit()
