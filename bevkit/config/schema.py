@@ -37,6 +37,8 @@ __all__ = [
     "LEGACY_MODEL_KEYS",
     "nest_model_section",
     "flat_model_section",
+    "ADDED_TRANSFORM_FIELDS",
+    "without_added_transform_defaults",
     "LossConfig",
     "TrainConfig",
     "RunConfig",
@@ -491,12 +493,24 @@ def config_to_dict(cfg: RunConfig) -> dict:
 # Fields that change what a checkpoint's weights mean; other fields (epochs, workers) may differ on resume.
 _MODEL_DEFINING = ("transform_name", "task", "model", "transform")
 
+#: Transform settings added after checkpoints and results existed, with the value every earlier
+#: run had: hashed only off it, so adding a setting does not orphan what was measured before it.
+ADDED_TRANSFORM_FIELDS = {"oracle_geometry": False}
+
+
+def without_added_transform_defaults(transform: dict | None) -> dict | None:
+    """A saved ``transform`` section less the :data:`ADDED_TRANSFORM_FIELDS` at their old value (new dict)."""
+    if not isinstance(transform, dict):
+        return transform
+    return {k: v for k, v in transform.items() if ADDED_TRANSFORM_FIELDS.get(k, object()) != v}
+
 
 def config_fingerprint(cfg: RunConfig | dict) -> str:
     """A short hash of the fields that define the model's architecture and outputs."""
     d = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
     core = {k: d.get(k) for k in _MODEL_DEFINING}
     core["model"] = flat_model_section(d.get("model") or {})
+    core["transform"] = without_added_transform_defaults(core["transform"])
     core["grid"] = d.get("data", {}).get("grid")
     if d.get("setting", "surround") != "surround":  # hashed only off its default: old keys stay
         core["setting"] = d["setting"]

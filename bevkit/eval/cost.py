@@ -252,6 +252,9 @@ def _run_memory_probe(tmp: Path, model_config: dict, state_dict_path, batch: Bat
             "intrinsics": batch.cameras.intrinsics.cpu(),
             "cam_to_ego": batch.cameras.cam_to_ego.cpu(),
             "ego_pose": batch.ego_pose.cpu(),
+            # Only a diagnostic that reads depth at inference gets it (bevkit.eval.evaluate).
+            "depth": None if batch.depth is None else batch.depth.cpu(),
+            "depth_valid": None if batch.depth_valid is None else batch.depth_valid.cpu(),
         },
         inputs,
     )
@@ -312,7 +315,13 @@ def _memory_probe(spec_path: str) -> None:
     image_hw = tuple(x["images"].shape[-2:])
     cams = Cameras(intrinsics=x["intrinsics"], cam_to_ego=x["cam_to_ego"], image_hw=image_hw)
     batch = Batch(
-        images=x["images"], cameras=cams, ego_pose=x["ego_pose"], targets={}, sample_tokens=["probe"]
+        images=x["images"],
+        cameras=cams,
+        ego_pose=x["ego_pose"],
+        targets={},
+        depth=x.get("depth"),
+        depth_valid=x.get("depth_valid"),
+        sample_tokens=["probe"],
     )
     gc.collect()
     before_kb = _read_status_kb("VmRSS")

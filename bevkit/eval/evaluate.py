@@ -231,10 +231,16 @@ def _load_run(checkpoint: str | Path, overrides) -> _Run:
 
 
 def _validation_data(cfg: RunConfig, progress: bool):
-    """The validation split (no augmentation, no reference depth) and its root; checks it has the tasks."""
+    """The validation split (no augmentation) and its root; checks it has the tasks.
+
+    No reference depth, unless the transform's config reads it at inference (a diagnostic such as
+    Splat2BEV's ``oracle_geometry``, which its run notes name)."""
+    from bevkit.transforms.registry import get_transform_class
+
     root, version = resolve_data_root(cfg, progress=progress)
-    no_depth = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, depth_source="none"))
-    dataset = build_dataset(no_depth, cfg.data.val_split, train=False, root=root, version=version)
+    if not get_transform_class(cfg.transform_name).reads_depth_at_inference(cfg.transform):
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, depth_source="none"))
+    dataset = build_dataset(cfg, cfg.data.val_split, train=False, root=root, version=version)
     if len(dataset) == 0:
         raise EvalError(f"split {cfg.data.val_split!r} of {root} has no samples; choose data.val_split")
     if cfg.setting == "pon":

@@ -44,7 +44,7 @@ import subprocess
 from datetime import datetime, timezone
 from pathlib import Path
 
-from bevkit.config.schema import flat_model_section
+from bevkit.config.schema import flat_model_section, without_added_transform_defaults
 from bevkit.errors import UserInputError
 from bevkit.io import write_json_atomic
 from bevkit.io.atomic import json_safe
@@ -178,6 +178,8 @@ def run_key(config: dict, tag: str = "final") -> str:
             d.pop(name, None)
     # The model section in the flat form every earlier result used (bevkit.config.flat_model_section).
     d["model"] = flat_model_section(d.get("model") or {})
+    if "transform" in d:
+        d["transform"] = without_added_transform_defaults(d["transform"])
     for section, defaults in _ADDED_SECTIONS.items():
         if d.get(section) == defaults:
             d.pop(section)

@@ -296,6 +296,15 @@ class ViewTransform(nn.Module):
         return {}
 
     @classmethod
+    def reads_depth_at_inference(cls, config: Any) -> bool:
+        """Whether this config's forward pass reads :attr:`TransformInputs.depth` in evaluation too.
+
+        ``False`` by default: evaluation gives a model no reference depth. A diagnostic that does
+        (Splat2BEV's ``oracle_geometry``) says so here, and the evaluator then loads it.
+        """
+        return False
+
+    @classmethod
     def table_notes(cls, config: Any, cameras: Cameras, grid: BEVGrid) -> dict[str, str]:
         """Facts a reader of a comparison must know about this transform on these cameras and grid.
 

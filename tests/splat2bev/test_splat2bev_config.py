@@ -9,6 +9,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from bevkit.config import build_config
+from bevkit.config.schema import ADDED_TRANSFORM_FIELDS
 from bevkit.transforms.splat2bev import Splat2BEVConfig
 
 CPU = {
@@ -61,6 +62,8 @@ CPU = {
     "head_lr": 2e-3,
     "joint_lr": 5e-4,
     "joint_generator_lr": 2e-5,
+    # Added since; hashed only off this value (bevkit.config.schema.ADDED_TRANSFORM_FIELDS).
+    "oracle_geometry": False,
 }
 PAPER = {
     **CPU,
@@ -104,7 +107,9 @@ def resolved(*overrides: str) -> dict:
 )
 def test_presets_resolve_to_the_values_of_before(overrides, expected):
     values = resolved(*overrides)
-    assert set(values) == set(expected)  # no field added or renamed: results and fingerprints use the keys
+    # No field renamed, none added outside ADDED_TRANSFORM_FIELDS: results and fingerprints use the keys.
+    assert set(values) == set(expected)
+    assert all(expected[k] == v for k, v in ADDED_TRANSFORM_FIELDS.items() if k in expected)
     for name, value in expected.items():
         assert values[name] == value and type(values[name]) is type(value), name
 

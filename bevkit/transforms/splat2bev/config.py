@@ -116,6 +116,12 @@ class Splat2BEVConfig:
             ``joint``; None = ``joint_lr``. The CPU preset keeps it low: on L_BEV alone a high rate
             undoes the geometry that pre-training built (``docs/splat2bev.md``), while the heads,
             after only a few ``head`` epochs, still need a high one.
+
+    Diagnostics (not the method):
+        oracle_geometry: put every Gaussian where a perfect generator would (the reference depth,
+            the scale rule's middle scale, no rotation: :func:`~.gaussians.oracle_gaussians`) and keep
+            the generator's opacities, colours and features; an upper bound of what better geometry
+            gives the BEV heads. Needs reference depth in every split (``data.depth_source=exact``).
     """
 
     # ------------------------------------------------------------------ generator
@@ -171,6 +177,8 @@ class Splat2BEVConfig:
     head_lr: float = 2e-3
     joint_lr: float = 5e-4
     joint_generator_lr: float | None = 2e-5
+    # ------------------------------------------------------------------ diagnostics
+    oracle_geometry: bool = False
 
     # The weight fields bevkit.config resolves (STANDIN_WEIGHTS): field -> (stand-in kind, its preset field).
     PRETRAINED_WEIGHTS: ClassVar[dict[str, tuple[str, str]]] = {

@@ -23,6 +23,7 @@ through :mod:`logging`; :meth:`Splat2BEVTransform.run_notes` records it with the
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 from pathlib import Path
@@ -31,6 +32,7 @@ import torch
 from einops import rearrange
 from torch import Tensor, nn
 
+from bevkit.errors import UserInputError
 from bevkit.geometry import BEVGrid
 from bevkit.losses.reconstruction import ReconstructionLossWeights, reconstruction_losses
 from bevkit.render import backend_note
@@ -38,7 +40,7 @@ from bevkit.render import backend_note
 from ..base import Stage, TransformInputs, TransformOutput, ViewTransform
 from .bev_splat import bev_channel_names, ortho_bev_splat
 from .config import Splat2BEVConfig
-from .gaussians import Gaussians, footprint_note
+from .gaussians import Gaussians, footprint_note, gaussian_grid_cameras, oracle_gaussians
 from .generator import GaussianGenerator
 from .monocular import patch_features_at_pixels
 from .rerender import ViewRenders, reference_depth, reference_views, render_input_views
@@ -203,7 +205,17 @@ class Splat2BEVTransform(ViewTransform):
         }
         if self.teacher is not None:
             notes["teacher_sha256"] = self.teacher.weights_sha256
+        if c.oracle_geometry:
+            notes["geometry"] = (
+                "ORACLE (diagnostic, not the method): every Gaussian at the reference depth with the "
+                "scale rule's middle scale; opacities, colours and features from the generator"
+            )
         return notes
+
+    @classmethod
+    def reads_depth_at_inference(cls, config) -> bool:
+        """``transform.oracle_geometry`` places the Gaussians at the reference depth, in evaluation too."""
+        return bool(cls.make_config(config).oracle_geometry)
 
     def after_stage(
         self,
@@ -275,12 +287,20 @@ class Splat2BEVTransform(ViewTransform):
         return any(p.requires_grad for p in self.reconstruction_head.parameters())
 
     def generate(self, inputs: TransformInputs) -> tuple[Gaussians, dict[str, Tensor]]:
-        """The Gaussians of a batch (ego frame) and the generator's diagnostics."""
+        """The Gaussians of a batch (ego frame) and the generator's diagnostics.
+
+        With ``oracle_geometry`` they are moved to the reference depth (:meth:`with_oracle_geometry`),
+        so the BEV splat, the re-rendered views, the end-of-stage report and the pictures all show
+        the Gaussians the run uses.
+        """
         self.check_inputs(inputs)
         c: Splat2BEVConfig = self.config
-        return self.generator(
+        gaussians, diag = self.generator(
             inputs.images, inputs.image_cameras, inputs.features if c.use_backbone_features else None
         )
+        if c.oracle_geometry:
+            gaussians = self.with_oracle_geometry(gaussians, inputs)
+        return gaussians, diag
 
     def splat_bev(self, gaussians: Gaussians) -> Tensor:
         """``[B, out_channels, X, Y]`` (bev): the orthographic splat."""
@@ -293,6 +313,33 @@ class Splat2BEVTransform(ViewTransform):
             height=c.bev_height_channel,
             colour=c.bev_colour_channel,
             backend=c.render_backend,
+        )
+
+    def with_oracle_geometry(self, gaussians: Gaussians, inputs: TransformInputs) -> Gaussians:
+        """``gaussians`` with the means, covariances and depth of :func:`oracle_gaussians` at the
+        reference depth (ego); opacity is the generator's, zeroed where there is no depth."""
+        if inputs.depth is None or inputs.depth_valid is None:
+            raise UserInputError(
+                "transform.oracle_geometry=true needs reference depth in the batch: set "
+                "data.depth_source=exact (synthetic world) or dir:<path>"
+            )
+        c: Splat2BEVConfig = self.config
+        oracle = oracle_gaussians(
+            inputs.depth,
+            inputs.depth_valid,
+            inputs.image_cameras,
+            gaussian_grid_cameras(inputs.image_cameras, c.image_scale, c.gaussian_stride),
+            span=0.5 * (c.scale_min + c.scale_max),
+            footprint=c.scale_footprint,
+            max_stretch=c.scale_max_stretch,
+        )
+        dtype = gaussians.means.dtype
+        return dataclasses.replace(
+            gaussians,
+            means=oracle.means.to(dtype),
+            covariances=oracle.covariances.to(dtype),
+            opacities=gaussians.opacities * oracle.opacities.to(dtype),
+            depth=oracle.depth.to(dtype),
         )
 
     def forward(self, inputs: TransformInputs) -> TransformOutput:
