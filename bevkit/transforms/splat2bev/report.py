@@ -24,7 +24,13 @@ from .gaussians import Gaussians, gaussian_grid_cameras, oracle_gaussians
 from .metrics import ReconstructionMeter, bev_coverage_counts
 from .rerender import reference_depth, reference_views
 
-__all__ = ["reconstruction_report", "oracle_batch_gaussians", "coverage_counts", "oracle_coverage"]
+__all__ = [
+    "reconstruction_report",
+    "oracle_batch_gaussians",
+    "config_oracle_gaussians",
+    "coverage_counts",
+    "oracle_coverage",
+]
 
 #: The tasks whose cells the coverage counts, where a batch has their targets: vehicles (issue
 #: 13's figure) and pedestrians, whose 1-2 cells are the hardest to cover from above.
@@ -42,12 +48,20 @@ def oracle_batch_gaussians(batch: Batch, config: Splat2BEVConfig, *, opacity: fl
         raise ValueError(
             "oracle Gaussians need reference depth: set data.depth_source (exact on the synthetic world)"
         )
+    return config_oracle_gaussians(batch.depth, batch.depth_valid, batch.cameras, config, opacity=opacity)
+
+
+def config_oracle_gaussians(
+    depth: torch.Tensor, valid: torch.Tensor, image_cameras, config: Splat2BEVConfig, *, opacity: float = 1.0
+) -> Gaussians:
+    """:func:`~.gaussians.oracle_gaussians` of ``depth, valid [B, N, 1, H, W]`` on the rig
+    ``image_cameras`` at ``(H, W)``, with the generator's Gaussian grid, scale rule and middle scale."""
     c = config
     return oracle_gaussians(
-        batch.depth,
-        batch.depth_valid,
-        batch.cameras,
-        gaussian_grid_cameras(batch.cameras, c.image_scale, c.gaussian_stride),
+        depth,
+        valid,
+        image_cameras,
+        gaussian_grid_cameras(image_cameras, c.image_scale, c.gaussian_stride),
         span=0.5 * (c.scale_min + c.scale_max),
         footprint=c.scale_footprint,
         max_stretch=c.scale_max_stretch,

@@ -40,9 +40,10 @@ from bevkit.render import backend_note
 from ..base import Stage, TransformInputs, TransformOutput, ViewTransform
 from .bev_splat import bev_channel_names, ortho_bev_splat
 from .config import Splat2BEVConfig
-from .gaussians import Gaussians, footprint_note, gaussian_grid_cameras, oracle_gaussians
+from .gaussians import Gaussians, footprint_note
 from .generator import GaussianGenerator
 from .monocular import patch_features_at_pixels
+from .report import config_oracle_gaussians, reconstruction_report
 from .rerender import ViewRenders, reference_depth, reference_views, render_input_views
 from .teacher import DINOTeacher, resolve_teacher
 
@@ -245,8 +246,6 @@ class Splat2BEVTransform(ViewTransform):
             max_batches: stop after this many batches.
             camera_names: titles of the views in the pictures.
         """
-        from .report import reconstruction_report
-
         device = next(model.parameters()).device
         batches = iter(batches)
         first = next(batches, None)
@@ -316,23 +315,14 @@ class Splat2BEVTransform(ViewTransform):
         )
 
     def with_oracle_geometry(self, gaussians: Gaussians, inputs: TransformInputs) -> Gaussians:
-        """``gaussians`` with the means, covariances and depth of :func:`oracle_gaussians` at the
+        """``gaussians`` with the means, covariances and depth of the oracle Gaussians at the
         reference depth (ego); opacity is the generator's, zeroed where there is no depth."""
         if inputs.depth is None or inputs.depth_valid is None:
             raise UserInputError(
                 "transform.oracle_geometry=true needs reference depth in the batch: set "
                 "data.depth_source=exact (synthetic world) or dir:<path>"
             )
-        c: Splat2BEVConfig = self.config
-        oracle = oracle_gaussians(
-            inputs.depth,
-            inputs.depth_valid,
-            inputs.image_cameras,
-            gaussian_grid_cameras(inputs.image_cameras, c.image_scale, c.gaussian_stride),
-            span=0.5 * (c.scale_min + c.scale_max),
-            footprint=c.scale_footprint,
-            max_stretch=c.scale_max_stretch,
-        )
+        oracle = config_oracle_gaussians(inputs.depth, inputs.depth_valid, inputs.image_cameras, self.config)
         dtype = gaussians.means.dtype
         return dataclasses.replace(
             gaussians,
