@@ -19,7 +19,7 @@ from bevkit.train.trainer import Trainer
 from bevkit.transforms.splat2bev import transform as transform_mod
 
 
-def _cfg(world, out):
+def _cfg(world, out, *extra):
     small = [f"transform.{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in SMALL_CONFIG.items()]
     # fmt: off
     return build_config([
@@ -29,7 +29,7 @@ def _cfg(world, out):
         "model.backbone.out_channels=8", "data.grid.x_bounds=[-20,20]", "data.grid.y_bounds=[-20,20]",
         "train.tensorboard=false", "train.progress=false", f"train.out_dir={out}", *small,
         # One epoch (one step) per stage, whatever the CPU preset's schedule.
-        "transform.pretrain_epochs=1", "transform.head_epochs=1", "transform.joint_epochs=1",
+        "transform.pretrain_epochs=1", "transform.head_epochs=1", "transform.joint_epochs=1", *extra,
     ])
     # fmt: on
 
@@ -81,3 +81,19 @@ def test_three_stages_report_pretraining_and_resume_inside_a_stage(tiny_world, t
         assert (tmp_path / "run" / "pictures" / stage / "bev.png").is_file()
     assert (tmp_path / "run" / "pictures" / "pretrain" / "reconstruction.png").is_file()
     assert set(result.metrics) == {"pretrain", "head", "joint"} and "vehicle" in result.metrics["joint"]
+
+
+def test_an_oracle_geometry_run_trains_and_evaluates_with_reference_depth(tiny_world, tmp_path):
+    """``transform.oracle_geometry=true`` through the trainer and ``bevkit eval``'s function: the
+    evaluator loads reference depth for it (the forward pass is an error without), and the result
+    names the geometry; the CPU memory probe gets the depth too."""
+    from bevkit.eval.evaluate import evaluate_checkpoint
+
+    cfg = _cfg(tiny_world, tmp_path / "run", "transform.oracle_geometry=true")
+    result = Trainer(cfg, log=lambda m: None).fit()
+    evaluation = evaluate_checkpoint(
+        result.checkpoints["joint"], results_dir=tmp_path / "results", warmup=0, runs=1,
+        preview_samples=0, progress=False,
+    )  # fmt: skip
+    assert "ORACLE" in evaluation.result["transform_notes"]["geometry"]
+    assert evaluation.result["peak_memory_mb"] is not None
