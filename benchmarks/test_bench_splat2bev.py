@@ -63,7 +63,7 @@ def test_bench_splat2bev_train_step(benchmark, preset, stage_name, backend):
     model.train()
 
     def step():
-        out = model(batch)
+        out = model(batch, decode=stage.trains_bev)  # as the trainer runs it
         loss, _ = compute_loss(out, batch, stage.objective)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -381,9 +381,8 @@ class Trainer:
         finished = epoch + 1 == stage.epochs
         # A stage that does not train on L_BEV (Splat2BEV's pretrain) leaves the heads as they
         # were, so its IoU would say nothing; its after_stage report is what counts.
-        trains_heads = "bev" in stage.objective.split("+")
         every = self.cfg.train.val_every
-        if trains_heads and (finished or (every and (epoch + 1) % every == 0)):
+        if stage.trains_bev and (finished or (every and (epoch + 1) % every == 0)):
             state["metrics"] = self.validate(stage.name, epoch, step)
         if finished:
             result.reports[stage.name] = self.after_stage(stage.name, epoch, step)
@@ -456,8 +455,10 @@ class Trainer:
         return step
 
     def _forward_backward(self, train_model, batch, stage, epoch, step, scaler, accum) -> dict:
+        # A stage without L_BEV (Splat2BEV's pretrain) needs no BEV: skipping the splat, the encoder
+        # and the heads saves about a quarter of its step (docs/splat2bev.md, Benchmarks).
         with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.use_amp):
-            out = train_model(batch)
+            out = train_model(batch, decode=stage.trains_bev)
             loss, parts = compute_loss(out, batch, stage.objective, self.cfg.loss)
         if not math.isfinite(parts["loss"]):
             last = latest_checkpoint(self.run_dir)

@@ -101,6 +101,11 @@ class Stage:
         """Whether the parameter ``parameter_name`` of BEVModel trains in this stage."""
         return any(parameter_name == p or parameter_name.startswith(p + ".") for p in self.trainable)
 
+    @property
+    def trains_bev(self) -> bool:
+        """Whether the objective includes L_BEV; without it the model decodes no BEV (``decode=False``)."""
+        return "bev" in self.objective.split("+")
+
 
 @dataclass
 class FeatureLevel:
@@ -132,6 +137,9 @@ class TransformInputs:
         depth_valid: ``[B, N, 1, H, W]`` bool, where ``depth`` is measured.
         pyramid: the backbone's levels, finest first; ``pyramid[0]`` is ``features`` at ``cameras``.
             Filled only when the transform sets ``needs_feature_pyramid``.
+        bev_wanted: False in a stage whose objective is only the transform's own losses (Splat2BEV's
+            ``pretrain``): the model decodes no BEV then, so the transform may skip computing it and
+            return ``bev=None``. Ignoring it is always correct, only slower.
     """
 
     features: Tensor
@@ -142,6 +150,7 @@ class TransformInputs:
     depth: Tensor | None = None
     depth_valid: Tensor | None = None
     pyramid: list[FeatureLevel] | None = None
+    bev_wanted: bool = True
 
     def __post_init__(self) -> None:
         if self.features.dim() != 5:
@@ -161,7 +170,8 @@ class TransformOutput:
     """What a view transform returns.
 
     Attributes:
-        bev: ``[B, C_out, X, Y]`` BEV features on the grid (rows front to back, cols left to right).
+        bev: ``[B, C_out, X, Y]`` BEV features on the grid (rows front to back, cols left to right);
+            None only where the inputs said ``bev_wanted=False``.
         aux: tensors for pictures and diagnostics (never optimised directly).
         losses: the transform's own loss terms, already weighted; the trainer sums them when
             the stage objective includes ``"transform"``.
@@ -170,7 +180,7 @@ class TransformOutput:
             counts only these cells, and the model predicts the others empty.
     """
 
-    bev: Tensor
+    bev: Tensor | None
     aux: dict[str, Tensor] = field(default_factory=dict)
     losses: dict[str, Tensor] = field(default_factory=dict)
     bev_mask: Tensor | None = None

@@ -7,6 +7,7 @@ parts. Its four children are exactly ``backbone``, ``view_transform``, ``bev_enc
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,7 +39,7 @@ class BEVModelOutput:
 
     Attributes:
         preds: ``{task: {"seg": [B, 1, X, Y], "center": [B, 1, X, Y], "offset": [B, 2, X, Y]}}``
-            (bev, logits).
+            (bev, logits); empty when the model was called with ``decode=False``.
         transform: the view transform's output (its BEV features, aux tensors and own losses).
     """
 
@@ -115,9 +116,19 @@ class BEVModel(nn.Module):
             pyramid=levels if self.view_transform.needs_feature_pyramid else None,
         )
 
-    def forward(self, batch: Batch) -> BEVModelOutput:
+    def forward(self, batch: Batch, *, decode: bool = True) -> BEVModelOutput:
+        """The predictions of ``batch``; ``decode=False`` (a stage trained only on the transform's own
+        losses) skips the BEV encoder and heads, and lets the transform skip its BEV output."""
         inputs = self.transform_inputs(batch)
+        if not decode:
+            inputs = dataclasses.replace(inputs, bev_wanted=False)
+            return BEVModelOutput(preds={}, transform=self.view_transform(inputs))
         out = self.view_transform(inputs)
+        if out.bev is None:
+            raise RuntimeError(
+                f"view transform {self.view_transform.name!r} returned bev=None though the model "
+                "decodes it (inputs.bev_wanted was True)"
+            )
         expected = (
             inputs.features.shape[0],
             self.view_transform.out_channels,

@@ -20,6 +20,7 @@ from bevkit.transforms.splat2bev.metrics import (
     ReconstructionMeter,
     depth_abs_rel,
     depth_delta_accuracy,
+    depth_rel_bias,
     psnr,
 )
 
@@ -125,9 +126,15 @@ def test_psnr_absrel_delta_against_numpy():
     pred, ref, valid = _depth_case(2)
     ab = _loop_per_view(pred, ref, valid, lambda ps: np.mean([abs(p - r) / r for p, r in ps]))
     dl = _loop_per_view(pred, ref, valid, lambda ps: np.mean([max(p / r, r / p) < 1.25 for p, r in ps]))
+    bias = _loop_per_view(pred, ref, valid, lambda ps: np.mean([(p - r) / r for p, r in ps]))
     got_ab = depth_abs_rel(pred, ref, valid)
     got_dl = depth_delta_accuracy(pred, ref, valid)
-    assert torch.isnan(got_ab[2]) and torch.isnan(got_dl[2])
+    got_bias = depth_rel_bias(pred, ref, valid)
+    assert torch.isnan(got_ab[2]) and torch.isnan(got_dl[2]) and torch.isnan(got_bias[2])
+    np.testing.assert_allclose(got_bias[:2].numpy(), bias, rtol=1e-10)
+    # Hand-worked bias: 1.2 and 0.9 against 1.0 -> (+0.2 - 0.1) / 2 = +0.05 (too far, on average).
+    p, r = torch.tensor([1.2, 0.9]).view(1, 1, 1, 2), torch.ones(1, 1, 1, 2)
+    assert depth_rel_bias(p, r, torch.ones_like(p, dtype=torch.bool)).item() == pytest.approx(0.05)
     np.testing.assert_allclose(got_ab[:2].numpy(), ab, rtol=1e-10)
     np.testing.assert_allclose(got_dl[:2].numpy(), dl, rtol=1e-10)
     # Hand-worked delta: ratios 1.2 (good), 1.3 (bad), 1/1.1 (good) -> 2/3.
@@ -148,5 +155,10 @@ def test_meter_averages_views_and_skips_views_without_depth():
         torch.cat([psnr(col, col * 0.9), psnr(col, col * 0.8)]).mean().item(), rel=1e-6
     )
     assert out["abs_rel"] == pytest.approx(depth_abs_rel(pred, ref, valid)[:2].mean().item(), rel=1e-6)
+    assert math.isnan(out["gaussian_abs_rel"])  # no Gaussian depths given
+    meter.update_gaussian_depth(pred, ref, valid)
+    out = meter.compute()
+    assert out["gaussian_abs_rel"] == pytest.approx(out["abs_rel"], rel=1e-6)  # the same pairs
+    assert out["gaussian_bias"] == pytest.approx(depth_rel_bias(pred, ref, valid)[:2].mean().item(), rel=1e-6)
     empty = ReconstructionMeter().compute()
     assert math.isnan(empty["psnr"]) and empty["views"] == 0

@@ -214,7 +214,11 @@ def test_after_stage_reports_reconstruction_after_pretraining_and_saves_pictures
     batch = small_batch(grid=GRID)
     metrics = model.view_transform.after_stage("pretrain", model, [batch, batch], tmp_path)
     coverage = {"recon/vehicle_coverage", "recon/vehicle_coverage_oracle"}
-    assert set(metrics) == {"recon/psnr", "recon/abs_rel", "recon/delta1", "recon/views"} | coverage
+    gaussian_depth = {"recon/gaussian_abs_rel", "recon/gaussian_bias"}
+    assert (
+        set(metrics)
+        == {"recon/psnr", "recon/abs_rel", "recon/delta1", "recon/views"} | coverage | gaussian_depth
+    )
     assert metrics["recon/views"] == 4 and 0 < metrics["recon/psnr"] < 60 and metrics["recon/abs_rel"] > 0
     # Shares of the batch's vehicle cells (their values are tested in test_splat2bev_footprint.py).
     assert all(0 <= metrics[k] <= 1 for k in coverage)
@@ -295,3 +299,55 @@ def test_pca_rgb_puts_the_strongest_pattern_first():
     assert abs(corr[0, 1]) > 0.95 and abs(corr[2, 3]) > 0.95
     masked = pca_rgb(feats, mask=torch.zeros(20, 30, dtype=torch.bool))
     assert masked.abs().sum() == 0
+
+
+def test_undecoded_forward_has_the_same_losses_and_splats_nothing(model, monkeypatch):
+    """What the pretrain stage runs (``decode=False``): the same reconstruction losses, no BEV splat."""
+    configure_stage(model, _stage(model, "pretrain"))  # the reconstruction losses are on
+    batch = small_batch(grid=GRID)
+    vt = model.view_transform
+    was_training = model.training
+    model.eval()  # one deterministic forward for both calls
+    splats = []
+    real = vt.splat_bev
+    monkeypatch.setattr(vt, "splat_bev", lambda g: splats.append(1) or real(g))
+    full = model(batch)  # with grad: the reconstruction losses are computed only then
+    undecoded = model(batch, decode=False)
+    model.train(was_training)
+    assert len(splats) == 1 and undecoded.transform.bev is None and undecoded.preds == {}
+    assert set(undecoded.transform.losses) == set(full.transform.losses) and full.transform.losses
+    for name, value in full.transform.losses.items():
+        torch.testing.assert_close(undecoded.transform.losses[name], value, rtol=0, atol=0)
+
+
+def test_the_report_gives_the_gaussians_own_depth_error_against_a_per_pixel_loop(model):
+    """``gaussian_abs_rel`` / ``gaussian_bias``: each Gaussian's z-depth against the reference depth
+    of the image pixel under its grid centre, per view, then averaged over the views."""
+    from bevkit.transforms.splat2bev.report import reconstruction_report
+
+    batch = small_batch(grid=GRID)
+    report = reconstruction_report(model, [batch])
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        pred = model.view_transform.generate(model.transform_inputs(batch))[0].depth.double()
+    model.train(was_training)
+    B, N, _, h, w = pred.shape
+    H, W = batch.depth.shape[-2:]
+    per_view_abs, per_view_bias = [], []
+    for b in range(B):
+        for n in range(N):
+            rels = []
+            for i in range(h):
+                for j in range(w):
+                    row, col = int((i + 0.5) * H / h), int((j + 0.5) * W / w)
+                    ref = float(batch.depth[b, n, 0, row, col])
+                    if bool(batch.depth_valid[b, n, 0, row, col]) and ref > 0:
+                        rels.append((float(pred[b, n, 0, i, j]) - ref) / ref)
+            if rels:
+                per_view_abs.append(sum(abs(r) for r in rels) / len(rels))
+                per_view_bias.append(sum(rels) / len(rels))
+    assert len(per_view_abs) == B * N  # both views see the ground
+    assert report["gaussian_abs_rel"] == pytest.approx(sum(per_view_abs) / len(per_view_abs), rel=1e-5)
+    assert report["gaussian_bias"] == pytest.approx(sum(per_view_bias) / len(per_view_bias), rel=1e-5)
+    assert report["gaussian_abs_rel"] > 0.01  # an untrained generator is measurably off

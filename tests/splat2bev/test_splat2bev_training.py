@@ -51,6 +51,10 @@ def test_three_stages_report_pretraining_and_resume_inside_a_stage(tiny_world, t
             # The trainer found the exact reference depth by itself (splat2bev wants it).
             assert "recon/depth_l1" in model_out.transform.losses
             assert float(model_out.transform.losses["recon/depth_l1"]) > 0
+            # No L_BEV in pretrain: the trainer asked for no BEV, and Splat2BEV splatted none.
+            assert model_out.preds == {} and model_out.transform.bev is None
+        else:
+            assert "vehicle" in model_out.preds and model_out.transform.bev is not None
         return real(model_out, batch, objective, *rest)
 
     monkeypatch.setattr(trainer_mod, "compute_loss", interrupt_in_head)
@@ -76,7 +80,7 @@ def test_three_stages_report_pretraining_and_resume_inside_a_stage(tiny_world, t
     assert len(warned) == 1 and "distillation is OFF" in warned[0], warned
     assert not [w for w in python_warnings if "distillation" in str(w.message)]
     pre = [m for m in logged if "after pretrain:" in m]
-    assert len(pre) == 1 and "recon/psnr" in pre[0] and "recon/abs_rel" in pre[0]
+    assert len(pre) == 1 and all(f"recon/{k}" in pre[0] for k in ("psnr", "abs_rel", "gaussian_abs_rel"))
     for stage in ("pretrain", "head", "joint"):
         assert (tmp_path / "run" / "pictures" / stage / "bev.png").is_file()
     assert (tmp_path / "run" / "pictures" / "pretrain" / "reconstruction.png").is_file()

@@ -26,6 +26,14 @@ def test_stage_longest_prefix_wins_and_default_covers_the_rest():
     assert not stage.is_trainable("backbones.x")
 
 
+def test_only_a_stage_without_l_bev_skips_the_bev():
+    trains = {
+        o: Stage("s", trainable=("heads",), objective=o).trains_bev
+        for o in ("bev", "transform", "bev+transform")
+    }
+    assert trains == {"bev": True, "transform": False, "bev+transform": True}
+
+
 def test_stage_rejects_bad_values():
     with pytest.raises(ValueError, match="objective"):
         Stage("train", trainable=("heads",), objective="depth")

@@ -13,7 +13,14 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["psnr", "depth_abs_rel", "depth_delta_accuracy", "bev_coverage_counts", "ReconstructionMeter"]
+__all__ = [
+    "psnr",
+    "depth_abs_rel",
+    "depth_rel_bias",
+    "depth_delta_accuracy",
+    "bev_coverage_counts",
+    "ReconstructionMeter",
+]
 
 
 def psnr(rendered: Tensor, target: Tensor, max_value: float = 1.0) -> Tensor:
@@ -44,6 +51,15 @@ def depth_abs_rel(pred: Tensor, ref: Tensor, valid: Tensor) -> Tensor:
     """``[V]`` mean ``|D_hat - D_ref| / D_ref`` over each view's valid pixels (NaN for a view without any)."""
     w, count = _valid_pairs(pred, ref, valid)
     rel = (pred - ref).abs() / ref.clamp_min(1e-6) * w
+    out = rel.flatten(1).sum(1) / count.clamp_min(1.0)
+    return torch.where(count > 0, out, torch.full_like(out, float("nan")))
+
+
+def depth_rel_bias(pred: Tensor, ref: Tensor, valid: Tensor) -> Tensor:
+    """``[V]`` mean signed ``(D_hat - D_ref) / D_ref`` over each view's valid pixels: above 0 = too far
+    (NaN for a view without any)."""
+    w, count = _valid_pairs(pred, ref, valid)
+    rel = (pred - ref) / ref.clamp_min(1e-6) * w
     out = rel.flatten(1).sum(1) / count.clamp_min(1.0)
     return torch.where(count > 0, out, torch.full_like(out, float("nan")))
 
@@ -89,14 +105,21 @@ def bev_coverage_counts(
 
 
 class ReconstructionMeter:
-    """Accumulates per-view PSNR, AbsRel and delta < 1.25 over a split; :meth:`compute` averages them."""
+    """Accumulates per-view PSNR, AbsRel and delta < 1.25 over a split; :meth:`compute` averages them.
+
+    The rendered depth is what pre-training fits; the Gaussians' own depths (:meth:`update_gaussian_depth`)
+    are what the BEV splat uses, and can be worse: a Gaussian hidden behind another in every view gets
+    little gradient from the rendered depth, yet the top-down splat sees it.
+    """
+
+    KEYS = ("psnr", "abs_rel", "delta1", "gaussian_abs_rel", "gaussian_bias")
 
     def __init__(self) -> None:
         self.reset()
 
     def reset(self) -> None:
-        self._sums = {"psnr": 0.0, "abs_rel": 0.0, "delta1": 0.0}
-        self._counts = {"psnr": 0, "abs_rel": 0, "delta1": 0}
+        self._sums = dict.fromkeys(self.KEYS, 0.0)
+        self._counts = dict.fromkeys(self.KEYS, 0)
 
     @torch.no_grad()
     def update(
@@ -113,13 +136,21 @@ class ReconstructionMeter:
             self._add("abs_rel", depth_abs_rel(depth.float(), ref.float(), valid))
             self._add("delta1", depth_delta_accuracy(depth.float(), ref.float(), valid))
 
+    @torch.no_grad()
+    def update_gaussian_depth(self, depth: Tensor, ref: Tensor, valid: Tensor) -> None:
+        """``[V, 1, h, w]`` the Gaussians' z-depths on their grid, the reference depth of the image
+        pixel under each grid centre, and where there is one."""
+        self._add("gaussian_abs_rel", depth_abs_rel(depth.float(), ref.float(), valid))
+        self._add("gaussian_bias", depth_rel_bias(depth.float(), ref.float(), valid))
+
     def _add(self, key: str, values: Tensor) -> None:
         values = values[~torch.isnan(values)]
         self._sums[key] += float(values.sum())
         self._counts[key] += int(values.numel())
 
     def compute(self) -> dict[str, float]:
-        """``{"psnr", "abs_rel", "delta1", "views"}``; a metric without any view is NaN."""
+        """``{"psnr", "abs_rel", "delta1", "gaussian_abs_rel", "gaussian_bias", "views"}``; a metric
+        without any view is NaN."""
         out = {k: (self._sums[k] / self._counts[k] if self._counts[k] else math.nan) for k in self._sums}
         out["views"] = float(self._counts["psnr"])
         return out

@@ -1,7 +1,8 @@
 """The end-of-stage report of Splat2BEV: reconstruction quality and BEV coverage on a split.
 
 :func:`reconstruction_report` re-renders every validation sample into its input views and
-returns PSNR, depth AbsRel and delta < 1.25 against the reference depth (see :mod:`.metrics`),
+returns PSNR, depth AbsRel and delta < 1.25 against the reference depth (see :mod:`.metrics`), the
+AbsRel and signed bias of the Gaussians' own depths (what the BEV splat uses),
 and the share of ground-truth vehicle (and pedestrian) cells that the top-down splat covers
 (accumulated alpha > 0.5), for the generator's Gaussians and for oracle Gaussians at the
 reference depth under the same scale rule (:func:`oracle_batch_gaussians`). It needs a
@@ -28,6 +29,7 @@ __all__ = [
     "reconstruction_report",
     "oracle_batch_gaussians",
     "config_oracle_gaussians",
+    "gaussian_depth_pairs",
     "coverage_counts",
     "oracle_coverage",
 ]
@@ -113,9 +115,11 @@ def reconstruction_report(
     """PSNR of the re-rendered views, depth AbsRel / delta < 1.25 and the BEV coverage over ``batches``.
 
     Returns:
-        ``{"psnr", "abs_rel", "delta1", "views"}``, plus ``"<task>_coverage"`` (the generator's
-        Gaussians) and ``"<task>_coverage_oracle"`` (oracle Gaussians at the reference depth) for
-        each of :data:`COVERAGE_TASKS` whose targets the batches have, with at least one cell.
+        ``{"psnr", "abs_rel", "delta1", "views"}`` (of the rendered views), ``"gaussian_abs_rel"`` and
+        ``"gaussian_bias"`` (of the Gaussians' own depths, which the BEV splat uses), plus
+        ``"<task>_coverage"`` (the generator's Gaussians) and ``"<task>_coverage_oracle"`` (oracle
+        Gaussians at the reference depth) for each of :data:`COVERAGE_TASKS` whose targets the
+        batches have, with at least one cell.
         The depth metrics and the oracle are NaN or absent when the batches carry no reference
         depth (``data.depth_source`` unset).
     """
@@ -140,7 +144,10 @@ def reconstruction_report(
             if batch.depth is not None:
                 ref, valid = reference_depth(batch.depth, batch.depth_valid, stride, c.depth_min_valid)
             meter.update(renders.colour, target, renders.depth, ref, valid)
-            _add_coverage(counts, gaussians, batch, vt.grid, c)
+            oracle = oracle_batch_gaussians(batch, c) if batch.depth is not None else None
+            if oracle is not None:
+                meter.update_gaussian_depth(*gaussian_depth_pairs(gaussians, oracle))
+            _add_coverage(counts, gaussians, oracle, batch, vt.grid, c)
     finally:
         model.train(was_training)
     out = meter.compute()
@@ -148,8 +155,21 @@ def reconstruction_report(
     return out
 
 
+def gaussian_depth_pairs(gaussians: Gaussians, oracle: Gaussians) -> tuple[torch.Tensor, ...]:
+    """``[V, 1, h, w]`` each: the Gaussians' z-depths, the oracle's (the reference depth of the image
+    pixel under each grid centre) and where the oracle has one (opacity > 0); ``V = B * N``."""
+    B, N, _, h, w = gaussians.depth.shape
+    valid = oracle.opacities.view(B * N, 1, h, w) > 0
+    return gaussians.depth.reshape(B * N, 1, h, w), oracle.depth.reshape(B * N, 1, h, w), valid
+
+
 def _add_coverage(
-    counts: dict, gaussians: Gaussians, batch: Batch, grid: BEVGrid, c: Splat2BEVConfig
+    counts: dict,
+    gaussians: Gaussians,
+    oracle: Gaussians | None,
+    batch: Batch,
+    grid: BEVGrid,
+    c: Splat2BEVConfig,
 ) -> None:
     """Add a batch's covered and total cells to ``counts["<task>_coverage[_oracle]"]``, for the
     generator's Gaussians and (with reference depth) the oracle's; one splat serves every task."""
@@ -157,8 +177,8 @@ def _add_coverage(
     if not tasks:
         return
     splats = {"": gaussians}
-    if batch.depth is not None:
-        splats["_oracle"] = oracle_batch_gaussians(batch, c)
+    if oracle is not None:
+        splats["_oracle"] = oracle
     for suffix, g in splats.items():
         alpha = bev_alpha(g, grid, c.bev_camera_height, backend=c.render_backend)
         for task in tasks:

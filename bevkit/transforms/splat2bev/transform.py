@@ -231,7 +231,9 @@ class Splat2BEVTransform(ViewTransform):
         """What to report when a stage ends (for the trainer to call; it knows no Splat2BEV specifics).
 
         After ``pretrain`` it returns the validation PSNR of the re-rendered views and depth
-        AbsRel / delta < 1.25 (``recon/psnr``, ``recon/abs_rel``, ``recon/delta1``), and the share of
+        AbsRel / delta < 1.25 (``recon/psnr``, ``recon/abs_rel``, ``recon/delta1``), the AbsRel and
+        signed bias of the Gaussians' own depths (``recon/gaussian_abs_rel``, ``recon/gaussian_bias``:
+        what the BEV splat uses), and the share of
         ground-truth vehicle (and pedestrian) cells the top-down splat covers, of the generator's
         Gaussians and of oracle ones at the reference depth (``recon/vehicle_coverage``,
         ``recon/vehicle_coverage_oracle``, ``recon/pedestrian_coverage``, ...; :mod:`.report`);
@@ -334,7 +336,7 @@ class Splat2BEVTransform(ViewTransform):
 
     def forward(self, inputs: TransformInputs) -> TransformOutput:
         gaussians, diag = self.generate(inputs)
-        bev = self.splat_bev(gaussians)
+        bev = self.splat_bev(gaussians) if inputs.bev_wanted else None
         aux = {"gaussian_depth": gaussians.depth, "seen": diag["seen"]}
         losses: dict[str, Tensor] = {}
         if self.wants_reconstruction():
