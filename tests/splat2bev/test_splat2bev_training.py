@@ -101,3 +101,30 @@ def test_an_oracle_geometry_run_trains_and_evaluates_with_reference_depth(tiny_w
     )  # fmt: skip
     assert "ORACLE" in evaluation.result["transform_notes"]["geometry"]
     assert evaluation.result["peak_memory_mb"] is not None
+
+
+def test_skipping_the_bev_in_pretrain_changes_nothing_the_run_keeps(tiny_world, tmp_path, monkeypatch):
+    """``pretrain`` runs with ``decode=False`` (no BEV splat, encoder or heads): the three stages end
+    on the very weights and buffers of a run that decodes the BEV at every step, as before 2026-12-25
+    (the frozen encoder and heads sit in eval mode, and the BEV side draws no random numbers)."""
+    from bevkit.transforms.bev_model import BEVModel
+
+    skipped = Trainer(_cfg(tiny_world, tmp_path / "skipped"), log=lambda m: None).fit()
+    real_forward = BEVModel.forward
+    asked: list[bool] = []
+
+    def always_decode(self, batch, decode=True):
+        asked.append(decode)
+        return real_forward(self, batch)
+
+    monkeypatch.setattr(BEVModel, "forward", always_decode)
+    decoded = Trainer(_cfg(tiny_world, tmp_path / "decoded"), log=lambda m: None).fit()
+    assert False in asked and True in asked  # pretrain asked to skip (and decoded here), head did not
+
+    def state(result):
+        return torch.load(result.checkpoints["joint"], weights_only=True)["model"]
+
+    a, b = state(skipped), state(decoded)
+    assert a.keys() == b.keys()
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
