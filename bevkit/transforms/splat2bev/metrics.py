@@ -47,21 +47,23 @@ def _valid_pairs(pred: Tensor, ref: Tensor, valid: Tensor) -> tuple[Tensor, Tens
     return w, w.flatten(1).sum(1)
 
 
+def _view_means(values: Tensor, w: Tensor, count: Tensor) -> Tensor:
+    """``[V]`` the mean of ``values [V, 1, h, w]`` over each view's weighted pixels; NaN where none."""
+    out = (values * w).flatten(1).sum(1) / count.clamp_min(1.0)
+    return torch.where(count > 0, out, torch.full_like(out, float("nan")))
+
+
 def depth_abs_rel(pred: Tensor, ref: Tensor, valid: Tensor) -> Tensor:
     """``[V]`` mean ``|D_hat - D_ref| / D_ref`` over each view's valid pixels (NaN for a view without any)."""
     w, count = _valid_pairs(pred, ref, valid)
-    rel = (pred - ref).abs() / ref.clamp_min(1e-6) * w
-    out = rel.flatten(1).sum(1) / count.clamp_min(1.0)
-    return torch.where(count > 0, out, torch.full_like(out, float("nan")))
+    return _view_means((pred - ref).abs() / ref.clamp_min(1e-6), w, count)
 
 
 def depth_rel_bias(pred: Tensor, ref: Tensor, valid: Tensor) -> Tensor:
     """``[V]`` mean signed ``(D_hat - D_ref) / D_ref`` over each view's valid pixels: above 0 = too far
     (NaN for a view without any)."""
     w, count = _valid_pairs(pred, ref, valid)
-    rel = (pred - ref) / ref.clamp_min(1e-6) * w
-    out = rel.flatten(1).sum(1) / count.clamp_min(1.0)
-    return torch.where(count > 0, out, torch.full_like(out, float("nan")))
+    return _view_means((pred - ref) / ref.clamp_min(1e-6), w, count)
 
 
 def depth_delta_accuracy(pred: Tensor, ref: Tensor, valid: Tensor, threshold: float = 1.25) -> Tensor:
@@ -69,9 +71,7 @@ def depth_delta_accuracy(pred: Tensor, ref: Tensor, valid: Tensor, threshold: fl
     w, count = _valid_pairs(pred, ref, valid)
     p = pred.clamp_min(1e-6)
     r = ref.clamp_min(1e-6)
-    good = (torch.maximum(p / r, r / p) < threshold).to(pred.dtype) * w
-    out = good.flatten(1).sum(1) / count.clamp_min(1.0)
-    return torch.where(count > 0, out, torch.full_like(out, float("nan")))
+    return _view_means((torch.maximum(p / r, r / p) < threshold).to(pred.dtype), w, count)
 
 
 def bev_coverage_counts(
