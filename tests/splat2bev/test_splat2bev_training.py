@@ -19,10 +19,10 @@ from bevkit.train.trainer import Trainer
 from bevkit.transforms.splat2bev import transform as transform_mod
 
 
-def _cfg(world, out, *extra):
+def _overrides(world, out, *extra) -> list[str]:
     small = [f"transform.{k}={json.dumps(v) if isinstance(v, list) else v}" for k, v in SMALL_CONFIG.items()]
     # fmt: off
-    return build_config([
+    return [
         "transform=splat2bev", f"data.root={world}", "data.version=v1.0-bevkit-synth",
         "data.batch_size=1", "data.num_workers=0", "data.augment=false", "data.max_train_samples=1",
         "data.max_val_samples=1", "data.protocol.input_size=[64,96]", "model.bev_encoder.width=8",
@@ -30,8 +30,12 @@ def _cfg(world, out, *extra):
         "train.tensorboard=false", "train.progress=false", f"train.out_dir={out}", *small,
         # One epoch (one step) per stage, whatever the CPU preset's schedule.
         "transform.pretrain_epochs=1", "transform.head_epochs=1", "transform.joint_epochs=1", *extra,
-    ])
+    ]
     # fmt: on
+
+
+def _cfg(world, out, *extra):
+    return build_config(_overrides(world, out, *extra))
 
 
 def test_three_stages_report_pretraining_and_resume_inside_a_stage(tiny_world, tmp_path, monkeypatch, caplog):
@@ -128,3 +132,21 @@ def test_skipping_the_bev_in_pretrain_changes_nothing_the_run_keeps(tiny_world, 
     assert a.keys() == b.keys()
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+
+
+def test_the_three_stages_train_under_two_ddp_ranks(tiny_world, tmp_path):
+    """``torchrun --nproc_per_node=2``: DDP (find_unused_parameters) through a ``pretrain`` that
+    decodes no BEV and the frozen-generator ``head`` stage, on 2 CPU processes."""
+    import os
+    import subprocess
+    import sys
+
+    overrides = _overrides(tiny_world, tmp_path / "ddp", "data.max_train_samples=2")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
+    proc = subprocess.run(
+        [*cmd, "-m", "bevkit", "train", *overrides], env=env, capture_output=True, text=True, timeout=900
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "after pretrain:" in proc.stdout and "recon/gaussian_abs_rel" in proc.stdout
+    assert (tmp_path / "ddp" / "checkpoints" / "stage-joint.pt").is_file()
