@@ -140,13 +140,12 @@ def reconstruction_report(
             gaussians, _ = vt.generate(inputs)
             renders = vt.render_views(gaussians, inputs, features=False)
             target = reference_views(batch.images, stride)
-            ref = valid = None
+            ref = valid = oracle = None
             if batch.depth is not None:
                 ref, valid = reference_depth(batch.depth, batch.depth_valid, stride, c.depth_min_valid)
-            meter.update(renders.colour, target, renders.depth, ref, valid)
-            oracle = oracle_batch_gaussians(batch, c) if batch.depth is not None else None
-            if oracle is not None:
+                oracle = oracle_batch_gaussians(batch, c)
                 meter.update_gaussian_depth(*gaussian_depth_pairs(gaussians, oracle))
+            meter.update(renders.colour, target, renders.depth, ref, valid)
             _add_coverage(counts, gaussians, oracle, batch, vt.grid, c)
     finally:
         model.train(was_training)
