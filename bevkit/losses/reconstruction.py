@@ -10,6 +10,9 @@ the ``k`` rendered views:
   ``d = log D_hat - log D_ref``: the paper's form (Eigen's with lambda = 1), no square root;
 * ``L_feat``: ``1 - cos`` of the rendered feature against the teacher feature, per pixel.
 
+Not the paper's, off by default: ``gaussian_depth_loss`` applies the two depth terms to the
+predicted depth map itself (each Gaussian's own z, on the Gaussian grid) besides the rendered one.
+
 A view without valid reference pixels contributes nothing to the depth terms (and the depth
 terms are 0 when no view has any).
 """
@@ -29,17 +32,20 @@ __all__ = [
     "silog_loss",
     "feature_cosine_loss",
     "reconstruction_losses",
+    "gaussian_depth_loss",
 ]
 
 
 @dataclass(frozen=True)
 class ReconstructionLossWeights:
-    """The weights of the four terms (the paper's 1, 0.2, 0.8, 0.1)."""
+    """The weights of the four terms (the paper's 1, 0.2, 0.8, 0.1), and of the per-Gaussian depth
+    term (not the paper's: 0)."""
 
     render: float = 1.0
     depth_l1: float = 0.2
     depth_silog: float = 0.8
     feat: float = 0.1
+    gaussian_depth: float = 0.0
 
 
 def _check(name: str, pred: Tensor, ref: Tensor) -> None:
@@ -141,3 +147,21 @@ def reconstruction_losses(
             raise ValueError("reconstruction_losses: teacher features need rendered_features too")
         out["feat"] = weights.feat * feature_cosine_loss(rendered_features, teacher_features)
     return out
+
+
+def gaussian_depth_loss(
+    depth: Tensor, reference: Tensor, valid: Tensor, weights: ReconstructionLossWeights
+) -> Tensor:
+    """``gaussian_depth * (depth_l1 * L1 + depth_silog * SILog)`` of the Gaussians' own depth map.
+
+    The rendered depth blends every Gaussian along a ray, so a Gaussian hidden behind a nearer one
+    costs the paper's depth terms nothing; this term holds each one to the reference depth of its
+    own pixel (``docs/splat2bev.md``, "The Gaussians' own depth").
+
+    Args:
+        depth: ``[V, 1, h, w]`` each Gaussian's z-depth on the Gaussian grid.
+        reference, valid: ``[V, 1, h, w]`` the reference depth at each grid pixel and its validity.
+    """
+    l1 = depth_l1_loss(depth, reference, valid)
+    silog = silog_loss(depth, reference, valid)
+    return weights.gaussian_depth * (weights.depth_l1 * l1 + weights.depth_silog * silog)

@@ -64,6 +64,7 @@ CPU = {
     "joint_generator_lr": 2e-5,
     # Added since; hashed only off this value (bevkit.config.schema.ADDED_TRANSFORM_FIELDS).
     "oracle_geometry": False,
+    "loss_gaussian_depth": 0.0,  # not the paper's; off in both presets
 }
 PAPER = {
     **CPU,

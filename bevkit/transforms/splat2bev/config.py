@@ -91,6 +91,10 @@ class Splat2BEVConfig:
         teacher_cache_dir: where teacher features are cached per image; None = ``$BEVKIT_CACHE_DIR`` or
             ``~/.cache/bevkit``, under ``dino_teacher/``.
         loss_render, loss_depth_l1, loss_depth_silog, loss_feat: weights of the four terms.
+        loss_gaussian_depth: not the paper's (0 in both presets): the two depth terms applied, at
+            this weight, to each Gaussian's own depth besides the rendered depth
+            (:func:`~bevkit.losses.reconstruction.gaussian_depth_loss`); the BEV splat uses the
+            Gaussians' own depth, which the rendered one leaves too far (``docs/splat2bev.md``).
         depth_min_valid: reference depths below this (metres) are ignored by the depth losses.
 
     BEV projection:
@@ -161,6 +165,7 @@ class Splat2BEVConfig:
     loss_depth_l1: float = 0.2
     loss_depth_silog: float = 0.8
     loss_feat: float = 0.1
+    loss_gaussian_depth: float = 0.0
     depth_min_valid: float = 0.1
     # ------------------------------------------------------------------ BEV projection
     bev_camera_height: float = 3.0
@@ -292,7 +297,7 @@ class Splat2BEVConfig:
         for name in ("pretrain_lr", "head_lr", "joint_lr", "monocular_lr", "joint_generator_lr"):
             lr = getattr(self, name)
             need(lr is None or lr > 0, f"{name} must be > 0, got {lr}")
-        for name in ("loss_render", "loss_depth_l1", "loss_depth_silog", "loss_feat"):
+        for name in ("loss_render", "loss_depth_l1", "loss_depth_silog", "loss_feat", "loss_gaussian_depth"):
             need(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
         self.monocular_layers = [int(v) for v in self.monocular_layers]
         self.unet_channels = [int(v) for v in self.unet_channels]

@@ -39,6 +39,7 @@ __all__ = [
     "footprint_note",
     "gaussian_covariances",
     "gaussian_grid_cameras",
+    "grid_reference_depth",
     "oracle_gaussians",
     "unproject_gaussian_means",
     "expected_depth",
@@ -186,6 +187,52 @@ def gaussian_covariances(frames: Tensor, rotations: Tensor, scales: Tensor) -> T
     return (R * scales.square().unsqueeze(-2)) @ R.transpose(-1, -2)
 
 
+def _grid_sources(
+    image_cameras: Cameras, grid_cameras: Cameras, image_hw: tuple[int, int], dtype: torch.dtype
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The image pixel under each grid pixel's centre: ``src [B, N, h, w, 2]`` (integer ``u, v``),
+    the grid-to-image scale ``s [B, N, 2]`` and the grid pixel centres ``uv [h, w, 2]``."""
+    H, W = image_hw
+    h, w = grid_cameras.image_hw
+    ki, kg = image_cameras.intrinsics.to(dtype), grid_cameras.intrinsics.to(dtype)
+    s = torch.stack([kg[..., 0, 0] / ki[..., 0, 0], kg[..., 1, 1] / ki[..., 1, 1]], -1)
+    uv = pixel_centers(h, w, device=ki.device, dtype=dtype)
+    src = (uv / s[:, :, None, None]).floor()
+    src = torch.minimum(src, src.new_tensor([W - 1, H - 1])).clamp_min(0)
+    return src, s, uv
+
+
+def _gather_at(depth: Tensor, valid: Tensor, src: Tensor) -> tuple[Tensor, Tensor]:
+    """``depth, valid [B, N, 1, H, W]`` at the pixels ``src [B, N, h, w, 2]`` -> ``[B, N, h, w]`` each
+    (valid: also positive and finite)."""
+    B, N, _, H, W = depth.shape
+    h, w = src.shape[2:4]
+    index = (src[..., 1] * W + src[..., 0]).long().flatten(2)  # [B, N, h * w]
+    d = depth.flatten(2).gather(2, index).view(B, N, h, w)
+    ok = valid.flatten(2).gather(2, index).view(B, N, h, w).bool() & (d > 0) & torch.isfinite(d)
+    return d, ok
+
+
+def grid_reference_depth(
+    depth: Tensor, valid: Tensor, image_cameras: Cameras, grid_cameras: Cameras
+) -> tuple[Tensor, Tensor]:
+    """The reference z-depth each Gaussian of a perfect generator would have, and where there is one.
+
+    Each grid pixel takes the depth of the image pixel under its centre (nearest: no blending
+    across depth edges), as :func:`oracle_gaussians` places its Gaussians.
+
+    Args:
+        depth, valid: ``[B, N, 1, H, W]`` reference z-depth (metres) and validity on ``image_cameras``.
+        grid_cameras: the rig at the Gaussian grid ``(h, w)``, a pure rescaling of ``image_cameras``.
+
+    Returns:
+        ``depth [B, N, 1, h, w]`` (0 where invalid) and bool ``valid [B, N, 1, h, w]``.
+    """
+    src, _, _ = _grid_sources(image_cameras, grid_cameras, tuple(depth.shape[-2:]), depth.dtype)
+    d, ok = _gather_at(depth, valid, src)
+    return torch.where(ok, d, torch.zeros_like(d)).unsqueeze(2), ok.unsqueeze(2)
+
+
 def oracle_gaussians(
     depth: Tensor,
     valid: Tensor,
@@ -221,14 +268,8 @@ def oracle_gaussians(
     B, N, _, H, W = depth.shape
     h, w = grid_cameras.image_hw
     dtype = depth.dtype
-    ki, kg = image_cameras.intrinsics.to(dtype), grid_cameras.intrinsics.to(dtype)
-    s = torch.stack([kg[..., 0, 0] / ki[..., 0, 0], kg[..., 1, 1] / ki[..., 1, 1]], -1)  # [B, N, 2]
-    uv = pixel_centers(h, w, device=depth.device, dtype=dtype)  # grid pixels
-    src = (uv / s[:, :, None, None]).floor()  # [B, N, h, w, 2] the image pixel under each centre
-    src = torch.minimum(src, src.new_tensor([W - 1, H - 1])).clamp_min(0)
-    index = (src[..., 1] * W + src[..., 0]).long().flatten(2)  # [B, N, h * w]
-    d = depth.flatten(2).gather(2, index).view(B, N, h, w)
-    ok = valid.flatten(2).gather(2, index).view(B, N, h, w).bool() & (d > 0) & torch.isfinite(d)
+    src, s, uv = _grid_sources(image_cameras, grid_cameras, (H, W), dtype)
+    d, ok = _gather_at(depth, valid, src)
     d = torch.where(ok, d, torch.ones_like(d))  # a harmless depth where there is none (opacity 0)
     offsets = (src + 0.5) * s[:, :, None, None] - uv  # onto that image pixel's ray
     means = unproject_gaussian_means(d, offsets, grid_cameras)

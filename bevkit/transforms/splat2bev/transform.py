@@ -34,13 +34,13 @@ from torch import Tensor, nn
 
 from bevkit.errors import UserInputError
 from bevkit.geometry import BEVGrid
-from bevkit.losses.reconstruction import ReconstructionLossWeights, reconstruction_losses
+from bevkit.losses.reconstruction import ReconstructionLossWeights, gaussian_depth_loss, reconstruction_losses
 from bevkit.render import backend_note
 
 from ..base import Stage, TransformInputs, TransformOutput, ViewTransform
 from .bev_splat import bev_channel_names, ortho_bev_splat
 from .config import Splat2BEVConfig
-from .gaussians import Gaussians, footprint_note
+from .gaussians import Gaussians, footprint_note, gaussian_grid_cameras, grid_reference_depth
 from .generator import GaussianGenerator
 from .monocular import patch_features_at_pixels
 from .report import config_oracle_gaussians, reconstruction_report
@@ -126,7 +126,7 @@ class Splat2BEVTransform(ViewTransform):
             c.feature_dim, self.teacher.channels if self.teacher else 0
         )
         self.loss_weights = ReconstructionLossWeights(
-            c.loss_render, c.loss_depth_l1, c.loss_depth_silog, c.loss_feat
+            c.loss_render, c.loss_depth_l1, c.loss_depth_silog, c.loss_feat, c.loss_gaussian_depth
         )
         self.bev_channels = bev_channel_names(
             c.feature_dim,
@@ -206,6 +206,11 @@ class Splat2BEVTransform(ViewTransform):
         }
         if self.teacher is not None:
             notes["teacher_sha256"] = self.teacher.weights_sha256
+        if c.loss_gaussian_depth:
+            notes["gaussian_depth_loss"] = (
+                f"NOT THE PAPER'S: the depth terms also on each Gaussian's own depth, weight "
+                f"{c.loss_gaussian_depth:g}"
+            )
         if c.oracle_geometry:
             notes["geometry"] = (
                 "ORACLE (diagnostic, not the method): every Gaussian at the reference depth with the "
@@ -342,6 +347,7 @@ class Splat2BEVTransform(ViewTransform):
         if self.wants_reconstruction():
             renders = self.render_views(gaussians, inputs)
             losses = self.reconstruction_losses(renders, inputs)
+            losses.update(self.gaussian_depth_losses(gaussians, inputs))
         return TransformOutput(bev=bev, aux=aux, losses=losses)
 
     # ------------------------------------------------------------------ reconstruction
@@ -394,6 +400,18 @@ class Splat2BEVTransform(ViewTransform):
             renders.colour, target, renders.depth, ref, valid, student, teacher, self.loss_weights
         )
         return {f"recon/{k}": v for k, v in terms.items()}
+
+    def gaussian_depth_losses(self, gaussians: Gaussians, inputs: TransformInputs) -> dict[str, Tensor]:
+        """``{"recon/gaussian_depth": ...}`` when ``loss_gaussian_depth`` > 0 and the batch has
+        reference depth (not the paper's; see :func:`~bevkit.losses.reconstruction.gaussian_depth_loss`)."""
+        c: Splat2BEVConfig = self.config
+        if not c.loss_gaussian_depth or inputs.depth is None or inputs.depth_valid is None:
+            return {}
+        grid = gaussian_grid_cameras(inputs.image_cameras, c.image_scale, c.gaussian_stride)
+        ref, valid = grid_reference_depth(inputs.depth, inputs.depth_valid, inputs.image_cameras, grid)
+        valid = valid & (ref > c.depth_min_valid)
+        flat = [rearrange(t, "b n 1 h w -> (b n) 1 h w") for t in (gaussians.depth, ref, valid)]
+        return {"recon/gaussian_depth": gaussian_depth_loss(*flat, self.loss_weights)}
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, distillation={self.distillation!r}"
