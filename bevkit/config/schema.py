@@ -495,7 +495,12 @@ _MODEL_DEFINING = ("transform_name", "task", "model", "transform")
 
 #: Transform settings added after checkpoints and results existed, with the value every earlier
 #: run had: hashed only off it, so adding a setting does not orphan what was measured before it.
-ADDED_TRANSFORM_FIELDS = {"oracle_geometry": False, "loss_gaussian_depth": 0.0}
+ADDED_TRANSFORM_FIELDS = {
+    "oracle_geometry": False,
+    "loss_gaussian_depth": 0.0,
+    "oracle_depth_scale": 1.0,
+    "oracle_depth_noise": 0.0,
+}
 
 
 def without_added_transform_defaults(transform: dict | None) -> dict | None:

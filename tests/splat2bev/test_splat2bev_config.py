@@ -65,6 +65,8 @@ CPU = {
     # Added since; hashed only off this value (bevkit.config.schema.ADDED_TRANSFORM_FIELDS).
     "oracle_geometry": False,
     "loss_gaussian_depth": 0.0,  # not the paper's; off in both presets
+    "oracle_depth_scale": 1.0,  # diagnostics of the oracle
+    "oracle_depth_noise": 0.0,
 }
 PAPER = {
     **CPU,

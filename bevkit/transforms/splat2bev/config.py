@@ -126,6 +126,10 @@ class Splat2BEVConfig:
             the scale rule's middle scale, no rotation: :func:`~.gaussians.oracle_gaussians`) and keep
             the generator's opacities, colours and features; an upper bound of what better geometry
             gives the BEV heads. Needs reference depth in every split (``data.depth_source=exact``).
+        oracle_depth_scale, oracle_depth_noise: with ``oracle_geometry``, the oracle's reference depth
+            times ``oracle_depth_scale`` and, per image pixel (so per Gaussian) and per forward pass,
+            ``exp(oracle_depth_noise * N(0, 1))``: how much a known depth error costs the BEV
+            (1 and 0: the true depth).
     """
 
     # ------------------------------------------------------------------ generator
@@ -184,6 +188,8 @@ class Splat2BEVConfig:
     joint_generator_lr: float | None = 2e-5
     # ------------------------------------------------------------------ diagnostics
     oracle_geometry: bool = False
+    oracle_depth_scale: float = 1.0
+    oracle_depth_noise: float = 0.0
 
     # The weight fields bevkit.config resolves (STANDIN_WEIGHTS): field -> (stand-in kind, its preset field).
     PRETRAINED_WEIGHTS: ClassVar[dict[str, tuple[str, str]]] = {
@@ -299,6 +305,12 @@ class Splat2BEVConfig:
             need(lr is None or lr > 0, f"{name} must be > 0, got {lr}")
         for name in ("loss_render", "loss_depth_l1", "loss_depth_silog", "loss_feat", "loss_gaussian_depth"):
             need(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
+        need(self.oracle_depth_scale > 0, f"oracle_depth_scale must be > 0, got {self.oracle_depth_scale}")
+        need(self.oracle_depth_noise >= 0, f"oracle_depth_noise must be >= 0, got {self.oracle_depth_noise}")
+        need(
+            self.oracle_geometry or (self.oracle_depth_scale == 1 and self.oracle_depth_noise == 0),
+            "oracle_depth_scale and oracle_depth_noise change the oracle: add transform.oracle_geometry=true",
+        )
         self.monocular_layers = [int(v) for v in self.monocular_layers]
         self.unet_channels = [int(v) for v in self.unet_channels]
 

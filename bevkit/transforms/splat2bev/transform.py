@@ -61,6 +61,14 @@ def log_notice_once(message: str) -> None:
         logger.warning(message)
 
 
+def perturbed_depth(depth: Tensor, scale: float, noise: float) -> Tensor:
+    """``depth * scale * exp(noise * N(0, 1))``, a fresh draw per pixel (``depth`` itself at 1 and 0)."""
+    if scale == 1 and not noise:
+        return depth
+    out = depth * scale
+    return out * torch.exp(noise * torch.randn_like(out)) if noise else out
+
+
 class ReconstructionHead(nn.Module):
     """What only the reconstruction losses use: the background colour of the re-rendered views and
     the 1 x 1 decoder from the ``C`` Gaussian features to the teacher's ``E`` channels.
@@ -216,6 +224,11 @@ class Splat2BEVTransform(ViewTransform):
                 "ORACLE (diagnostic, not the method): every Gaussian at the reference depth with the "
                 "scale rule's middle scale; opacities, colours and features from the generator"
             )
+            if c.oracle_depth_scale != 1 or c.oracle_depth_noise:
+                notes["geometry"] += (
+                    f"; that depth times {c.oracle_depth_scale:g} and a log-normal error of sigma "
+                    f"{c.oracle_depth_noise:g} per Gaussian"
+                )
         return notes
 
     @classmethod
@@ -329,7 +342,8 @@ class Splat2BEVTransform(ViewTransform):
                 "transform.oracle_geometry=true needs reference depth in the batch: set "
                 "data.depth_source=exact (synthetic world) or dir:<path>"
             )
-        oracle = config_oracle_gaussians(inputs.depth, inputs.depth_valid, inputs.image_cameras, self.config)
+        depth = perturbed_depth(inputs.depth, self.config.oracle_depth_scale, self.config.oracle_depth_noise)
+        oracle = config_oracle_gaussians(depth, inputs.depth_valid, inputs.image_cameras, self.config)
         dtype = gaussians.means.dtype
         return dataclasses.replace(
             gaussians,
