@@ -136,3 +136,10 @@ def image_only_inputs(batch):
         grid=BEVGrid(),
         images=batch.images,
     )
+
+
+def inputs_with_depth(batch):
+    """:func:`image_only_inputs` of ``batch`` with its reference depth and validity."""
+    inputs = image_only_inputs(batch)
+    inputs.depth, inputs.depth_valid = batch.depth, batch.depth_valid
+    return inputs

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from s2b_helpers import SMALL_CONFIG, image_only_inputs, ring_cameras, small_batch
+from s2b_helpers import SMALL_CONFIG, image_only_inputs, inputs_with_depth, ring_cameras, small_batch
 
 from bevkit.config import config_fingerprint
 from bevkit.eval.results import run_key
@@ -68,19 +68,13 @@ def _transform(weight: float, oracle: bool = False) -> Splat2BEVTransform:
     return Splat2BEVTransform(config, in_channels=1, grid=BEVGrid()).train()
 
 
-def _inputs_with_depth(batch):
-    inputs = image_only_inputs(batch)
-    inputs.depth, inputs.depth_valid = batch.depth, batch.depth_valid
-    return inputs
-
-
 def test_the_term_is_added_only_when_weighted_and_reaches_the_depth_head():
     """Weight 0 (both presets) adds no term and changes no other; a weight adds
     ``recon/gaussian_depth``, equal to the loss of the Gaussians' depth against the grid reference,
     and its gradient reaches the generator. With oracle geometry the Gaussians are at the
     reference: the term is 0."""
     batch = small_batch(image_hw=(64, 96), cameras=(0, 5))
-    inputs = _inputs_with_depth(batch)
+    inputs = inputs_with_depth(batch)
     off, on = _transform(0.0), _transform(2.0)
     on.load_state_dict(off.state_dict())
     out_off, out_on = off(inputs), on(inputs)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from s2b_helpers import SMALL_CONFIG, image_only_inputs, small_batch
+from s2b_helpers import SMALL_CONFIG, image_only_inputs, inputs_with_depth, small_batch
 
 from bevkit.config import config_fingerprint
 from bevkit.errors import UserInputError
@@ -19,12 +19,6 @@ def _transform(oracle: bool) -> Splat2BEVTransform:
     return Splat2BEVTransform(config, in_channels=1, grid=BEVGrid()).eval()
 
 
-def _inputs_with_depth(batch):
-    inputs = image_only_inputs(batch)
-    inputs.depth, inputs.depth_valid = batch.depth, batch.depth_valid
-    return inputs
-
-
 def test_oracle_geometry_puts_the_gaussians_on_the_ground_and_keeps_their_appearance():
     """Over a level ground (depth from the ray-plane intersection, s2b_helpers): every Gaussian with
     a depth lies on ego z = 0, below the horizon; opacities are the generator's there and 0 above
@@ -32,7 +26,7 @@ def test_oracle_geometry_puts_the_gaussians_on_the_ground_and_keeps_their_appear
     batch = small_batch(image_hw=(64, 96), cameras=(0, 5))
     oracle, plain = _transform(oracle=True), _transform(oracle=False)
     plain.load_state_dict(oracle.state_dict())
-    inputs = _inputs_with_depth(batch)
+    inputs = inputs_with_depth(batch)
     with torch.no_grad():
         learned, _ = plain.generate(inputs)
         moved, _ = oracle.generate(inputs)
@@ -52,7 +46,7 @@ def test_the_forward_pass_splats_the_moved_gaussians():
     """With the setting on, the BEV features are the splat of the moved Gaussians, not of the learned
     ones (the re-rendered views, the report and the pictures read the same ``generate``)."""
     batch = small_batch(image_hw=(64, 96), cameras=(0, 5))
-    inputs = _inputs_with_depth(batch)
+    inputs = inputs_with_depth(batch)
     oracle, plain = _transform(oracle=True), _transform(oracle=False)
     plain.load_state_dict(oracle.state_dict())
     with torch.no_grad():
@@ -102,7 +96,7 @@ def test_a_scaled_oracle_moves_every_gaussian_along_its_ray():
     """``oracle_depth_scale=1.25``: each Gaussian's depth is 1.25 x the true oracle's, and its mean
     lies on the same ray from its camera at 1.25 x the distance (by hand: centre + 1.25 (p - centre))."""
     batch = small_batch(image_hw=(64, 96), cameras=(0, 5))
-    inputs = _inputs_with_depth(batch)
+    inputs = inputs_with_depth(batch)
     true, scaled = _perturbed(), _perturbed(scale=1.25)
     with torch.no_grad():
         g_true, _ = true.generate(inputs)
@@ -120,7 +114,7 @@ def test_a_noisy_oracle_has_the_log_normal_error_it_names():
     """``oracle_depth_noise=0.2``: log(depth / true depth) over the Gaussians has mean 0 and std 0.2
     (768 draws: within 15 %), and a second forward pass draws afresh."""
     batch = small_batch(image_hw=(64, 96), cameras=(0, 5))
-    inputs = _inputs_with_depth(batch)
+    inputs = inputs_with_depth(batch)
     true, noisy = _perturbed(), _perturbed(noise=0.2)
     with torch.no_grad():
         g_true, _ = true.generate(inputs)
