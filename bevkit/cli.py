@@ -118,6 +118,7 @@ def _cmd_compare(args) -> int:
         seeds=args.seeds,
         budget=args.budget,
         threshold_rule=args.threshold_rule,
+        label=args.label,
         ablation=args.ablation,
         per_task=args.per_task,
         include=args.include,
@@ -367,6 +368,12 @@ def _add_compare(sub) -> None:
         default="fixed",
         choices=["fixed", "best-val"],
         help="IoU at 0.5 (default), or the best of 0.4/0.45/0.5 on val (GaussianLSS's rule)",
+    )
+    p.add_argument(
+        "--label",
+        default=None,
+        metavar="TEXT",
+        help="name the rows 'TRANSFORM (TEXT)' (default: the transform and its transform.* overrides)",
     )
     p.add_argument("--ablation", default=None, metavar="TRANSFORM", help="run TRANSFORM's ablations instead")
     p.add_argument("--per-task", action="store_true", help="one model per task, not one multi-head")

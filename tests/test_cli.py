@@ -153,7 +153,7 @@ def test_eval_of_a_fresh_checkpoint_exits_0_and_prints_iou_and_latency(tiny_worl
     assert not list((tmp_path / "results").glob("*.npz"))
 
 
-def test_compare_passes_preview_samples_and_refuses_a_negative(monkeypatch, capsys):
+def test_compare_passes_preview_samples_and_label_and_refuses_a_negative(monkeypatch, capsys):
     import bevkit.compare
 
     seen = {}
@@ -165,7 +165,10 @@ def test_compare_passes_preview_samples_and_refuses_a_negative(monkeypatch, caps
     monkeypatch.setattr(bevkit.compare, "run_compare", fake_run_compare)
     with pytest.raises(SystemExit):
         main(["compare", "--preview-samples", "0"])
-    assert seen["preview_samples"] == 0
+    assert seen["preview_samples"] == 0 and seen["label"] is None
+    with pytest.raises(SystemExit):
+        main(["compare", "--label", "depth term"])
+    assert seen["label"] == "depth term"
     with pytest.raises(SystemExit) as refused:
         main(["compare", "--preview-samples", "-1"])
     assert refused.value.code == 2

@@ -21,6 +21,7 @@ from .grid import (
     check_grid_tasks,
     parse_names,
     parse_sizes,
+    row_label,
 )
 from .runner import CompareResult, GridRun, render_outputs, run_compare, run_grid
 
@@ -42,6 +43,7 @@ __all__ = [
     "parse_names",
     "parse_sizes",
     "render_outputs",
+    "row_label",
     "run_compare",
     "run_grid",
 ]

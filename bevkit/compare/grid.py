@@ -26,6 +26,7 @@ __all__ = [
     "parse_names",
     "check_grid_tasks",
     "build_grid",
+    "row_label",
     "ablation_grid",
     "check_distinct_rows",
 ]
@@ -221,12 +222,13 @@ def build_grid(
     overrides=(),
     per_task: bool = False,
     seeds: int = 1,
+    label: str | None = None,
 ) -> list[RunSpec]:
     """One spec per transform, input size and seed (and per task with ``per_task``), all on one budget.
 
     By default a transform trains one model with a head per task (one run per size and seed);
     ``per_task=True`` trains a separate model per task, as the papers did. ``seeds`` runs of each
-    use ``train.seed=0 .. seeds-1``.
+    use ``train.seed=0 .. seeds-1``. A row is named by :func:`row_label`.
     """
     tasks = check_grid_tasks(tasks)
     names = parse_names(transforms)
@@ -236,12 +238,43 @@ def build_grid(
     budget = _budget(preset, epochs, max_steps_per_epoch)
     groups = [(t,) for t in tasks] if per_task else [tasks]
     return [
-        RunSpec(name, (h, w), group, _run_overrides(name, budget, group, (h, w), user, seed), name, seed=k)
+        RunSpec(
+            name,
+            (h, w),
+            group,
+            _run_overrides(name, budget, group, (h, w), user, seed),
+            row_label(name, user, label),
+            seed=k,
+        )
         for name in names
         for h, w in sizes
         for group in groups
         for k, seed in _seeds(seeds)
     ]
+
+
+def row_label(transform: str, overrides=(), label: str | None = None) -> str:
+    """The table row of ``transform``: ``"splat2bev (LABEL)"``, else its ``transform.*`` overrides.
+
+    A row trained with a changed transform setting must not read as the transform's defaults in a
+    pasted table: ``transform.loss_gaussian_depth=1`` makes the row
+    ``"splat2bev [loss_gaussian_depth=1]"``. A path value is shortened to its file name. Other
+    overrides (the trunk, the budget, the data) apply to every row alike; each result's config
+    records them.
+    """
+    if label is not None:
+        if not str(label).strip():
+            raise CompareError(
+                "--label is empty; give the text that names these rows, e.g. --label 'depth term'"
+            )
+        return f"{transform} ({str(label).strip()})"
+    changed = []
+    for item in overrides:
+        key, value = (part.strip() for part in str(item).split("=", 1))
+        key = key.lstrip("+")
+        if key.startswith("transform."):
+            changed.append(f"{key.removeprefix('transform.')}={os.path.basename(value.rstrip('/')) or value}")
+    return f"{transform} [{', '.join(changed)}]" if changed else transform
 
 
 def _run_overrides(

@@ -613,13 +613,16 @@ def _compare_specs(
 
     No transforms (and no ablation) means no runs: only the included results are compared.
     """
+    label = shared.pop("label", None)
     if ablation:
+        if label is not None:
+            raise CompareError("--label names the rows of a comparison; an ablation's rows are its variants")
         specs = ablation_grid(ablation, tasks, sizes[0], **shared)
         check_distinct_rows(specs)
         return specs
     if not parse_names(transforms):
         return []
-    return build_grid(tasks, transforms, sizes, per_task=per_task, **shared)
+    return build_grid(tasks, transforms, sizes, per_task=per_task, label=label, **shared)
 
 
 def _setting_defaults(setting: str, tasks, sizes, preset: str, ablation, overrides) -> tuple:
@@ -651,6 +654,7 @@ def run_compare(
     seeds: int = 1,
     budget="steps",
     threshold_rule: str = "fixed",
+    label: str | None = None,
     ablation: str | None = None,
     per_task: bool = False,
     include=(),
@@ -686,6 +690,8 @@ def run_compare(
             on this machine, see :mod:`bevkit.compare.budget`); results of two budgets never share a table.
         threshold_rule: ``"fixed"`` (IoU at 0.5) or ``"best-val"`` (the best of 0.4, 0.45, 0.5 on val);
             results of two rules never share a table.
+        label: names the rows ``"<transform> (<label>)"`` (a comparison only); by default a row is
+            its transform and the ``transform.*`` overrides (:func:`bevkit.compare.grid.row_label`).
         ablation: a transform name (``"splat2bev"``) to run its ablations instead.
         per_task: one model per task instead of one multi-head model per transform.
         include: extra result JSON files shown as rows (labelled by their transform), under the
@@ -706,7 +712,9 @@ def run_compare(
     budget, threshold_rule = parse_budget(budget), check_threshold_rule(threshold_rule)
     check_budget_options(budget, max_steps_per_epoch, overrides, retime)
     shared = dict(preset=preset, epochs=epochs, max_steps_per_epoch=max_steps_per_epoch, overrides=overrides)
-    specs = _compare_specs(tasks, transforms, sizes, ablation, per_task, {**shared, "seeds": seeds})
+    specs = _compare_specs(
+        tasks, transforms, sizes, ablation, per_task, {**shared, "seeds": seeds, "label": label}
+    )
     task_list = list(check_grid_tasks(tasks))
     extra = [load_result(p) for p in include or ()]
     if not specs and not extra:
@@ -725,7 +733,7 @@ def run_compare(
     )
     command["setting"] = setting
     command.update(overrides=list(overrides), per_task=per_task, **guard)
-    command.update(seeds=seeds, budget=budget.setting, threshold_rule=threshold_rule)
+    command.update(seeds=seeds, budget=budget.setting, threshold_rule=threshold_rule, label=label)
     if out_dir is None:
         out_dir = Path(results_dir) / (f"ablation-{ablation}" if ablation else "compare")
     manifest = _manifest(command, grid_runs, extra, time.time() - t0, Path(out_dir))

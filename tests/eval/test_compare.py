@@ -516,3 +516,29 @@ def test_a_time_budget_compare_records_the_budget_and_names_it_in_the_header(tin
         assert run.result["config"]["settings"]["train"]["max_steps_per_epoch"] == budget["steps_per_epoch"]
     assert "budget: equal time (1 min on cpu" in res.tables[0].title
     assert "lss: time budget:" in res.terminal and "simplebev: time budget:" in res.terminal
+
+
+def test_a_row_names_its_transform_overrides_and_the_label_replaces_them():
+    overrides = ["data.root=/d", "transform.loss_gaussian_depth=1", "transform.teacher_weights=/w/dino.pth"]
+    (spec,) = build_grid("vehicle", ["splat2bev"], "224x480", overrides=overrides)
+    assert spec.label == "splat2bev [loss_gaussian_depth=1, teacher_weights=dino.pth]"
+    (plain,) = build_grid("vehicle", ["splat2bev"], "224x480", overrides=["data.root=/d"])
+    assert plain.label == "splat2bev"  # trunk and data overrides are every row's: not in the name
+    (named,) = build_grid("vehicle", ["splat2bev"], "224x480", overrides=overrides, label=" depth term ")
+    assert named.label == "splat2bev (depth term)"
+    assert named.overrides == spec.overrides  # a name changes the table, never the run
+    with pytest.raises(CompareError, match="--label is empty"):
+        build_grid("vehicle", ["lss"], label=" ")
+
+
+def test_a_labelled_compare_reuses_the_runs_and_names_its_rows(setup, tmp_path):
+    kwargs, first, _ = setup
+    again = run_compare(**kwargs, label="same runs", out_dir=tmp_path, progress=False, log=lambda m: None)
+    assert [r.action for r in again.runs] == ["reused", "reused"]
+    rows = {row.label for table in again.tables for row in table.rows}
+    assert rows == {"lss (same runs)", "simplebev (same runs)"}
+    manifest = json.loads((tmp_path / "compare.json").read_text())
+    assert manifest["command"]["label"] == "same runs"
+    assert {r["label"] for r in manifest["runs"]} == rows
+    with pytest.raises(CompareError, match="an ablation's rows are its variants"):
+        run_compare(ablation="splat2bev", label="x", results_dir=tmp_path, progress=False)
