@@ -30,6 +30,7 @@ __all__ = [
     "semantics_path",
     "encode_semantics_png",
     "load_semantics",
+    "input_semantics",
 ]
 
 #: Label index -> name. ``structure`` is every unannotated object (poles, trees, walls, buildings).
@@ -116,3 +117,15 @@ def load_semantics(path) -> np.ndarray:
     if int(labels.max(initial=0)) >= len(SEMANTIC_CLASSES):
         raise ValueError(f"{path} holds labels >= {len(SEMANTIC_CLASSES)}: not a bevkit semantic map")
     return labels
+
+
+def input_semantics(dataroot, image_filename: str, A: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+    """The labels of a camera image as the network sees it: ``[H, W]`` uint8 at ``out_hw``.
+
+    ``A`` is the image's source-pixel affine (``ImageTransform.matrix()``); the labels are warped
+    by it with nearest sampling, as exact depth maps are (``augmentation.warp_nearest``), so label,
+    depth and image pixels line up. Pixels outside the source image get :data:`SKY` (0).
+    """
+    from bevkit.data.augmentation import warp_nearest
+
+    return warp_nearest(load_semantics(semantics_path(dataroot, image_filename)), A, out_hw)

@@ -40,6 +40,7 @@ __all__ = [
     "gaussian_covariances",
     "gaussian_grid_cameras",
     "grid_reference_depth",
+    "grid_pixel_values",
     "oracle_gaussians",
     "unproject_gaussian_means",
     "expected_depth",
@@ -231,6 +232,17 @@ def grid_reference_depth(
     src, _, _ = _grid_sources(image_cameras, grid_cameras, tuple(depth.shape[-2:]), depth.dtype)
     d, ok = _gather_at(depth, valid, src)
     return torch.where(ok, d, torch.zeros_like(d)).unsqueeze(2), ok.unsqueeze(2)
+
+
+def grid_pixel_values(values: Tensor, image_cameras: Cameras, grid_cameras: Cameras) -> Tensor:
+    """``values [B, N, C, H, W]`` on ``image_cameras`` at the image pixel under each grid centre:
+    ``[B, N, C, h, w]``, the pixel :func:`grid_reference_depth` takes (labels, masks: no blending)."""
+    B, N, C, H, W = values.shape
+    src, _, _ = _grid_sources(image_cameras, grid_cameras, (H, W), torch.float64)
+    h, w = src.shape[2:4]
+    index = (src[..., 1] * W + src[..., 0]).long().flatten(2)  # [B, N, h * w]
+    picked = values.flatten(3).gather(3, index[:, :, None].expand(B, N, C, h * w))
+    return picked.view(B, N, C, h, w)
 
 
 def oracle_gaussians(

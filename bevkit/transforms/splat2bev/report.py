@@ -12,8 +12,9 @@ features) and batches of :class:`~bevkit.data.batch.Batch`.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
+import pandas as pd
 import torch
 
 from bevkit.data.batch import Batch
@@ -30,6 +31,7 @@ __all__ = [
     "oracle_batch_gaussians",
     "config_oracle_gaussians",
     "gaussian_depth_pairs",
+    "depth_error_by_class",
     "coverage_counts",
     "oracle_coverage",
 ]
@@ -160,6 +162,43 @@ def gaussian_depth_pairs(gaussians: Gaussians, oracle: Gaussians) -> tuple[torch
     B, N, _, h, w = gaussians.depth.shape
     valid = oracle.opacities.view(B * N, 1, h, w) > 0
     return gaussians.depth.reshape(B * N, 1, h, w), oracle.depth.reshape(B * N, 1, h, w), valid
+
+
+def depth_error_by_class(
+    depth: torch.Tensor,
+    reference: torch.Tensor,
+    valid: torch.Tensor,
+    labels: torch.Tensor,
+    names: Sequence[str],
+) -> pd.DataFrame:
+    """Depth error by what each pixel (or Gaussian) shows: one row per class present, then ``all``.
+
+    Args:
+        depth, reference: z-depths (metres), any one shape; valid: bool, where ``reference`` counts.
+        labels: integer class index of each element (same shape); names: the classes' names.
+
+    Returns:
+        Columns ``count``, ``share`` (of the valid elements), ``abs_rel`` (mean ``|d / r - 1|``),
+        ``bias`` (mean ``d / r - 1``), ``median_ratio`` (median ``d / r``) and ``within_1_25`` (share
+        with ``max(d / r, r / d) < 1.25``), indexed by class name.
+    """
+    ok = valid.flatten().bool() & (reference.flatten() > 0)
+    ratio = (depth.flatten()[ok] / reference.flatten()[ok]).double()
+    cls = labels.flatten()[ok].long()
+    groups = [(name, ratio[cls == k]) for k, name in enumerate(names)] + [("all", ratio)]
+    rows = {
+        name: dict(
+            count=r.numel(),
+            share=r.numel() / max(ratio.numel(), 1),
+            abs_rel=float((r - 1).abs().mean()),
+            bias=float((r - 1).mean()),
+            median_ratio=float(r.median()),
+            within_1_25=float((torch.maximum(r, 1 / r) < 1.25).double().mean()),
+        )
+        for name, r in groups
+        if r.numel()
+    }
+    return pd.DataFrame.from_dict(rows, orient="index")
 
 
 def _add_coverage(
