@@ -10,7 +10,10 @@ Splat2BEV checkpoint, every validation view is run through the generator, and th
 
 is split by the class of that pixel (``report.depth_error_by_class``). The median height of the
 reference points of each class is printed beside it: ground classes at 0 m, vehicles about 1 m,
-which checks that labels, depth and Gaussians line up.
+which checks that labels, depth and Gaussians line up. For the Gaussians whose ray meets the
+ego ground plane z = 0, ``ground_median_ratio`` is the median of their depth over the depth at
+which their ray meets it, and ``reference_ground_ratio`` that of the reference depth: a
+generator that put every pixel on the ground would have 1 in the first column for every class.
 
 Run (the checkpoint's own config and data, its validation split; exact depth is switched on):
 
@@ -33,6 +36,7 @@ from bevkit.data.augmentation import base_image_transform
 from bevkit.data.batch import collate_samples
 from bevkit.data.synthetic.semantics import SEMANTIC_CLASSES, input_semantics
 from bevkit.eval.evaluate import _load_run
+from bevkit.geometry import ground_plane_depth
 from bevkit.transforms.splat2bev.gaussians import gaussian_grid_cameras, grid_pixel_values
 from bevkit.transforms.splat2bev.report import config_oracle_gaussians, depth_error_by_class
 from bevkit.transforms.splat2bev.rerender import reference_depth
@@ -60,12 +64,23 @@ def load(checkpoint: str, max_samples: int | None):
     return run.model, val, root, loader
 
 
+def _median_ratio(a: torch.Tensor, b: torch.Tensor, ok: torch.Tensor, cls: torch.Tensor) -> dict:
+    """Median of ``a / b`` per class where ``ok``."""
+    out = {}
+    for k, name in enumerate(SEMANTIC_CLASSES):
+        sel = ok & (cls == k)
+        if sel.any():
+            out[name] = float((a[sel] / b[sel]).median())
+    return out
+
+
 @torch.no_grad()
 def by_class(checkpoint: str, max_samples: int | None) -> pd.DataFrame:
     """The per-class table of ``checkpoint``: the Gaussians' columns, then ``rendered_*`` ones."""
     model, val, root, loader = load(checkpoint, max_samples)
     vt, c = model.view_transform, model.view_transform.config
-    parts = {k: [] for k in ("depth", "ref", "ok", "cls", "height", "r_depth", "r_ref", "r_ok", "r_cls")}
+    keys = ("depth", "ref", "ok", "cls", "height", "ground", "r_depth", "r_ref", "r_ok", "r_cls")
+    parts = {k: [] for k in keys}
     for batch in loader:
         inputs = model.transform_inputs(batch)
         gaussians, _ = vt.generate(inputs)
@@ -80,6 +95,7 @@ def by_class(checkpoint: str, max_samples: int | None) -> pd.DataFrame:
             ("ok", oracle.opacities > 0),
             ("cls", grid_pixel_values(labels, batch.cameras, grid)),
             ("height", oracle.means[..., 2]),
+            ("ground", ground_plane_depth(grid.intrinsics.double(), grid.cam_to_ego.double(), grid.image_hw)),
             ("r_depth", vt.render_views(gaussians, inputs, features=False).depth),
             ("r_ref", r_ref),
             ("r_ok", r_ok),
@@ -94,6 +110,9 @@ def by_class(checkpoint: str, max_samples: int | None) -> pd.DataFrame:
         for k, name in enumerate(SEMANTIC_CLASSES)
     }
     table["height_m"] = pd.Series(heights)
+    meets = p["ok"] & (p["ground"] > 0)
+    table["ground_median_ratio"] = pd.Series(_median_ratio(p["depth"], p["ground"], meets, p["cls"]))
+    table["reference_ground_ratio"] = pd.Series(_median_ratio(p["ref"], p["ground"], meets, p["cls"]))
     return table.join(rendered[["abs_rel", "bias", "median_ratio"]].add_prefix("rendered_"))
 
 
@@ -105,6 +124,7 @@ def main() -> None:
     parser.add_argument("--max-samples", type=int, default=30, help="validation samples (default 30)")
     parser.add_argument("--csv", default=None, help="also write every table to this CSV")
     args = parser.parse_args()
+    pd.set_option("display.width", 250)
     tables = []
     for checkpoint in args.checkpoints:
         with warnings.catch_warnings():

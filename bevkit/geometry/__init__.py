@@ -6,6 +6,7 @@ Imports nothing else of bevkit. The conventions are in ``docs/conventions.md``.
 from .cameras import (
     Cameras,
     crop_affine,
+    ground_plane_depth,
     pixel_centers,
     project_points,
     resize_affine,
@@ -29,6 +30,7 @@ __all__ = [
     "Cameras",
     "bev_camera_ego_to_cam",
     "crop_affine",
+    "ground_plane_depth",
     "frustum_points",
     "invert_rigid",
     "make_transform",

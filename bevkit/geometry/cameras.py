@@ -25,6 +25,7 @@ __all__ = [
     "Cameras",
     "project_points",
     "unproject_depth",
+    "ground_plane_depth",
     "pixel_centers",
 ]
 
@@ -111,6 +112,29 @@ def unproject_depth(
     R = cam_to_ego[..., :3, :3]
     t = cam_to_ego[..., :3, 3]
     return torch.einsum("...ij,...hwj->...hwi", R, p_cam) + t[..., None, None, :]
+
+
+def ground_plane_depth(
+    intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, image_hw: tuple[int, int]
+) -> torch.Tensor:
+    """The z-depth at which each pixel centre's ray meets the ego ground plane z = 0.
+
+    The ray of pixel ``(u, v)`` is ``c + z R K^-1 [u, v, 1]`` (camera centre ``c``, its camera z is
+    ``z``), so it meets the plane at ``z = -c_z / d_z`` with ``d = R K^-1 [u, v, 1]``.
+
+    Args:
+        intrinsics: ``[..., 3, 3]`` for ``image_hw``; cam_to_ego: ``[..., 4, 4]``.
+
+    Returns:
+        ``[..., H, W]`` z-depth in metres; 0 where the ray does not go down to the plane (at or
+        above the horizon, or a camera below the plane looking up).
+    """
+    H, W = image_hw
+    ones = torch.ones(*intrinsics.shape[:-2], H, W, dtype=intrinsics.dtype, device=intrinsics.device)
+    centre_z = cam_to_ego[..., 2, 3][..., None, None]
+    ray_z = unproject_depth(ones, intrinsics, cam_to_ego)[..., 2] - centre_z
+    down = (ray_z < -1e-9) & (centre_z > 0)
+    return torch.where(down, centre_z / -torch.where(down, ray_z, -torch.ones_like(ray_z)), 0.0)
 
 
 # ------------------------------------------------------------------------------- the rig

@@ -13,6 +13,7 @@ from bevkit.geometry import (
     bev_camera_ego_to_cam,
     crop_affine,
     frustum_points,
+    ground_plane_depth,
     invert_rigid,
     make_transform,
     matrix_to_quaternion,
@@ -20,6 +21,7 @@ from bevkit.geometry import (
     resize_affine,
     rotation_affine,
     transform_points,
+    unproject_depth,
 )
 
 CAM_FRONT_Q = [0.5, -0.5, 0.5, -0.5]  # the real nuScenes CAM_FRONT mounting
@@ -118,6 +120,25 @@ def test_project_hand_worked_point():
     uv, depth = cams.project(pt)
     torch.testing.assert_close(depth, torch.tensor([[[10.0]]], dtype=torch.float64))
     torch.testing.assert_close(uv, torch.tensor([[[[400 - 63.3, 225.0]]]], dtype=torch.float64))
+
+
+def test_ground_plane_depth_of_a_level_camera_by_similar_triangles():
+    """A level camera 1.5 m up: the ray of row v meets the ground at z = 1.5 f / (v - cy) below the
+    principal row, and never at or above it; a pitched camera's ground points lie on z = 0."""
+    cams = _front_rig(H=9, W=16, f=12.0)
+    depth = ground_plane_depth(cams.intrinsics, cams.cam_to_ego, cams.image_hw)[0, 0]
+    assert depth.shape == (9, 16)
+    for row in range(9):
+        v = row + 0.5
+        want = 1.5 * 12.0 / (v - 4.5) if v > 4.5 else 0.0
+        torch.testing.assert_close(depth[row], torch.full((16,), want, dtype=torch.float64))
+    pitch = Quaternion(CAM_FRONT_Q) * Quaternion(axis=[1.0, 0.0, 0.0], angle=0.2)  # about the camera's x
+    pitched = torch.tensor(make_transform(pitch.elements, [1.7, 0.0, 1.5]))[None, None]
+    depth = ground_plane_depth(cams.intrinsics, pitched, (9, 16))
+    points = unproject_depth(depth[0, 0], cams.intrinsics[0, 0], pitched[0, 0])
+    hit = depth[0, 0] > 0
+    assert 0 < int(hit.sum()) < 9 * 16
+    torch.testing.assert_close(points[..., 2][hit], torch.zeros(int(hit.sum()), dtype=torch.float64))
 
 
 def test_unproject_then_project_returns_pixel_centres():
