@@ -7,7 +7,9 @@ and the share of ground-truth vehicle (and pedestrian) cells that the top-down s
 (accumulated alpha > 0.5), for the generator's Gaussians and for oracle Gaussians at the
 reference depth under the same scale rule (:func:`oracle_batch_gaussians`). It needs a
 :class:`~bevkit.transforms.bev_model.BEVModel` (the generator reads the shared backbone's
-features) and batches of :class:`~bevkit.data.batch.Batch`.
+features) and batches of :class:`~bevkit.data.batch.Batch`. :func:`depth_error_by_class` splits
+a depth error by what each pixel shows (``benchmarks/splat2bev_depth_by_class.py`` feeds it the
+synthetic world's labels).
 """
 
 from __future__ import annotations
