@@ -56,22 +56,14 @@ def view_labels(dataset, root, token: str) -> torch.Tensor:
 def load(checkpoint: str, max_samples: int | None):
     """The model of ``checkpoint`` and a loader of its validation split, with exact depth."""
     run = _load_run(checkpoint, ["data.depth_source=exact"])
+    if run.ckpt["transform"] != "splat2bev":
+        raise SystemExit(f"{checkpoint} is a {run.ckpt['transform']!r} checkpoint; give a Splat2BEV one")
     cfg = run.cfg
     root, version = resolve_data_root(cfg, progress=False)
     val = build_dataset(cfg, cfg.data.val_split, train=False, root=root, version=version)
     n = len(val) if max_samples is None else min(max_samples, len(val))
     loader = DataLoader(Subset(val, range(n)), batch_size=2, collate_fn=collate_samples)
     return run.model, val, root, loader
-
-
-def _median_ratio(a: torch.Tensor, b: torch.Tensor, ok: torch.Tensor, cls: torch.Tensor) -> dict:
-    """Median of ``a / b`` per class where ``ok``."""
-    out = {}
-    for k, name in enumerate(SEMANTIC_CLASSES):
-        sel = ok & (cls == k)
-        if sel.any():
-            out[name] = float((a[sel] / b[sel]).median())
-    return out
 
 
 @torch.no_grad()
@@ -111,8 +103,9 @@ def by_class(checkpoint: str, max_samples: int | None) -> pd.DataFrame:
     }
     table["height_m"] = pd.Series(heights)
     meets = p["ok"] & (p["ground"] > 0)
-    table["ground_median_ratio"] = pd.Series(_median_ratio(p["depth"], p["ground"], meets, p["cls"]))
-    table["reference_ground_ratio"] = pd.Series(_median_ratio(p["ref"], p["ground"], meets, p["cls"]))
+    for column, depth in (("ground_median_ratio", p["depth"]), ("reference_ground_ratio", p["ref"])):
+        on_ground = depth_error_by_class(depth, p["ground"], meets, p["cls"], SEMANTIC_CLASSES)
+        table[column] = on_ground["median_ratio"].drop("all")
     return table.join(rendered[["abs_rel", "bias", "median_ratio"]].add_prefix("rendered_"))
 
 

@@ -17,6 +17,8 @@ from pathlib import Path, PurePosixPath
 import cv2
 import numpy as np
 
+from bevkit.data.augmentation import warp_nearest
+
 from .ground import CARPARK, PAINT_WHITE, PAINT_YELLOW, ROAD, TERRAIN, WALKWAY
 
 __all__ = [
@@ -126,6 +128,4 @@ def input_semantics(dataroot, image_filename: str, A: np.ndarray, out_hw: tuple[
     by it with nearest sampling, as exact depth maps are (``augmentation.warp_nearest``), so label,
     depth and image pixels line up. Pixels outside the source image get :data:`SKY` (0).
     """
-    from bevkit.data.augmentation import warp_nearest
-
     return warp_nearest(load_semantics(semantics_path(dataroot, image_filename)), A, out_hw)

@@ -203,14 +203,20 @@ def _grid_sources(
     return src, s, uv
 
 
+def _pick(values: Tensor, src: Tensor) -> Tensor:
+    """``values [B, N, C, H, W]`` at the pixels ``src [B, N, h, w, 2]`` (integer ``u, v``) ->
+    ``[B, N, C, h, w]``."""
+    B, N, C, H, W = values.shape
+    h, w = src.shape[2:4]
+    index = (src[..., 1] * W + src[..., 0]).long().flatten(2)  # [B, N, h * w]
+    return values.flatten(3).gather(3, index[:, :, None].expand(B, N, C, h * w)).view(B, N, C, h, w)
+
+
 def _gather_at(depth: Tensor, valid: Tensor, src: Tensor) -> tuple[Tensor, Tensor]:
     """``depth, valid [B, N, 1, H, W]`` at the pixels ``src [B, N, h, w, 2]`` -> ``[B, N, h, w]`` each
     (valid: also positive and finite)."""
-    B, N, _, H, W = depth.shape
-    h, w = src.shape[2:4]
-    index = (src[..., 1] * W + src[..., 0]).long().flatten(2)  # [B, N, h * w]
-    d = depth.flatten(2).gather(2, index).view(B, N, h, w)
-    ok = valid.flatten(2).gather(2, index).view(B, N, h, w).bool() & (d > 0) & torch.isfinite(d)
+    d = _pick(depth, src)[:, :, 0]
+    ok = _pick(valid, src)[:, :, 0].bool() & (d > 0) & torch.isfinite(d)
     return d, ok
 
 
@@ -237,12 +243,8 @@ def grid_reference_depth(
 def grid_pixel_values(values: Tensor, image_cameras: Cameras, grid_cameras: Cameras) -> Tensor:
     """``values [B, N, C, H, W]`` on ``image_cameras`` at the image pixel under each grid centre:
     ``[B, N, C, h, w]``, the pixel :func:`grid_reference_depth` takes (labels, masks: no blending)."""
-    B, N, C, H, W = values.shape
-    src, _, _ = _grid_sources(image_cameras, grid_cameras, (H, W), torch.float64)
-    h, w = src.shape[2:4]
-    index = (src[..., 1] * W + src[..., 0]).long().flatten(2)  # [B, N, h * w]
-    picked = values.flatten(3).gather(3, index[:, :, None].expand(B, N, C, h * w))
-    return picked.view(B, N, C, h, w)
+    src, _, _ = _grid_sources(image_cameras, grid_cameras, tuple(values.shape[-2:]), torch.float64)
+    return _pick(values, src)
 
 
 def oracle_gaussians(
